@@ -1,0 +1,12 @@
+"""ogpo: Off-Policy Generative Policy Optimization in PyTorch.
+
+Fine-tune flow (and diffusion) behaviour-cloning policies online: an off-policy critic ensemble learns from
+every real transition, and PPO runs entirely inside the policy's denoising process with the critic's value of
+each final action as the terminal reward.
+"""
+
+__version__ = "0.1.0"
+
+
+class OGPOError(RuntimeError):
+    """An error whose message tells the user what is wrong and how to fix it."""

@@ -1,0 +1,150 @@
+"""Replay buffer of per-env-step transitions, sampled as H-step sequences, with a success buffer inside it.
+
+Storage is one ring per environment, `[E, C, ...]`, so each env's steps are contiguous in time and an H-step
+sequence is a slice. Every step has a logical time (its index in that env's stream); slot = time % C.
+An H-step sequence from time t keeps its first L <= H steps: it stops after a step that ended the episode
+and before any step not yet written. The TD target then bootstraps from the next observation of its last
+valid step with gamma^L, and not at all if that step terminated the episode.
+
+The success buffer is the set of stored steps whose episode reached success: flags are set on all of an
+episode's steps when it ends successfully and cleared when a slot is overwritten.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from ogpo import OGPOError
+
+
+@dataclass
+class SequenceBatch:
+    obs: Tensor  # [B, O]
+    actions: Tensor  # [B, H*A], chunk; steps past the sequence's end repeat its last valid action
+    reward_sum: Tensor  # [B], sum_{j<L} gamma^j r_{t+j}
+    bootstrap: Tensor  # [B], gamma^L * (1 - terminal)
+    next_obs: Tensor  # [B, O], s_{t+L}
+    length: Tensor  # [B], L
+
+
+class ReplayBuffer:
+    def __init__(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu"):
+        self.num_rows, self.row_capacity = num_rows, max(1, math.ceil(capacity / num_rows))
+        self.obs_dim, self.act_dim, self.device = obs_dim, act_dim, torch.device(device)
+        shape = (num_rows, self.row_capacity)
+        self.obs = torch.zeros(*shape, obs_dim, device=self.device)
+        self.next_obs = torch.zeros(*shape, obs_dim, device=self.device)
+        self.actions = torch.zeros(*shape, act_dim, device=self.device)
+        self.rewards = torch.zeros(shape, device=self.device)
+        self.terminated = torch.zeros(shape, dtype=torch.bool, device=self.device)
+        self.done = torch.zeros(shape, dtype=torch.bool, device=self.device)  # terminated or truncated
+        self.success = torch.zeros(shape, dtype=torch.bool, device=self.device)
+        self.count = torch.zeros(num_rows, dtype=torch.long, device=self.device)  # steps ever written per row
+        self.episode_start = torch.zeros(num_rows, dtype=torch.long, device=self.device)
+
+    def __len__(self) -> int:
+        return int(self.count.clamp(max=self.row_capacity).sum())
+
+    @property
+    def num_successful(self) -> int:
+        return int(self.success.sum())
+
+    def add(self, rows: Tensor, obs: Tensor, actions: Tensor, rewards: Tensor, terminated: Tensor,
+            truncated: Tensor, next_obs: Tensor, success: Tensor) -> None:
+        """Append one step for each of `rows` [k] (distinct); episodes that end here are finalised.
+
+        `success` [k] says whether the episode has reached success by this step.
+        """
+        slot = self.count[rows] % self.row_capacity
+        done = terminated | truncated
+        self.obs[rows, slot], self.next_obs[rows, slot], self.actions[rows, slot] = obs, next_obs, actions
+        self.rewards[rows, slot], self.terminated[rows, slot], self.done[rows, slot] = rewards, terminated, done
+        self.success[rows, slot] = False
+        self.count[rows] += 1
+        for row in rows[done & success].tolist():
+            self._mark_successful(row)
+        ended = rows[done]
+        self.episode_start[ended] = self.count[ended]
+
+    def _mark_successful(self, row: int) -> None:
+        end = int(self.count[row])
+        start = max(int(self.episode_start[row]), end - self.row_capacity)
+        self.success[row, torch.arange(start, end, device=self.device) % self.row_capacity] = True
+
+    def add_episodes(self, row: int, obs: Tensor, actions: Tensor, rewards: Tensor, episode_ends: Tensor,
+                     success: Tensor, terminated_at_end: Tensor) -> None:
+        """Write whole episodes (e.g. demonstrations) into one row: obs/actions/rewards [N, ...], ends [E]."""
+        if len(obs) > self.row_capacity:
+            raise OGPOError(f"{len(obs)} demonstration steps do not fit a replay row of {self.row_capacity}; "
+                            f"raise train.buffer_capacity")
+        starts = torch.cat([episode_ends.new_zeros(1), episode_ends[:-1]])
+        for start, end, succ, term in zip(starts.tolist(), episode_ends.tolist(), success.tolist(), terminated_at_end.tolist()):
+            for t in range(start, end):
+                last = t == end - 1
+                self.add(torch.tensor([row], device=self.device), obs[t:t + 1], actions[t:t + 1], rewards[t:t + 1],
+                         torch.tensor([last and term], device=self.device), torch.tensor([last and not term], device=self.device),
+                         obs[t + 1:t + 2] if not last else obs[t:t + 1], torch.tensor([succ], device=self.device))
+
+    def _sample_starts(self, batch_size: int, successful_only: bool) -> tuple[Tensor, Tensor]:
+        """Rows [B] and logical start times [B] drawn uniformly from stored (or successful) steps."""
+        if successful_only:
+            row, slot = self.success.nonzero(as_tuple=True)
+            if len(row) == 0:
+                raise OGPOError("the success buffer is empty: no stored episode has succeeded yet")
+            pick = torch.randint(len(row), (batch_size,), device=self.device)
+            row, slot = row[pick], slot[pick]
+            # Map the slot back to its logical time: the newest time <= count - 1 with that slot.
+            newest = self.count[row] - 1
+            time = newest - (newest - slot) % self.row_capacity
+            return row, time
+        stored = self.count.clamp(max=self.row_capacity)
+        if int(stored.sum()) == 0:
+            raise OGPOError("the replay buffer is empty; collect environment steps before updating")
+        flat = torch.randint(int(stored.sum()), (batch_size,), device=self.device)
+        cumulative = stored.cumsum(0)
+        row = torch.searchsorted(cumulative, flat, right=True)
+        offset = flat - (cumulative[row] - stored[row])
+        time = self.count[row] - stored[row] + offset
+        return row, time
+
+    def sample(self, batch_size: int, horizon: int, gamma: float, successful_only: bool = False) -> SequenceBatch:
+        row, start = self._sample_starts(batch_size, successful_only)
+        steps = torch.arange(horizon, device=self.device)
+        time = start[:, None] + steps  # [B, H]
+        slot = time % self.row_capacity
+        rows = row[:, None].expand_as(time)
+        written = time < self.count[row][:, None]
+        done = self.done[rows, slot] & written
+        ended_before = (done.cumsum(1) - done.long()) > 0  # an earlier step of the sequence ended the episode
+        valid = written & ~ended_before  # [B, H]; step 0 is always valid
+        length = valid.sum(1)
+        last_slot = (start + length - 1) % self.row_capacity
+        discounts = gamma ** steps.to(self.rewards.dtype)
+        reward_sum = (self.rewards[rows, slot] * valid * discounts).sum(1)
+        bootstrap = gamma ** length.to(self.rewards.dtype) * (~self.terminated[row, last_slot]).to(self.rewards.dtype)
+        action_slot = (start[:, None] + torch.minimum(steps, length[:, None] - 1)) % self.row_capacity
+        actions = self.actions[rows, action_slot].reshape(batch_size, horizon * self.act_dim)
+        return SequenceBatch(self.obs[row, start % self.row_capacity], actions, reward_sum, bootstrap,
+                             self.next_obs[row, last_slot], length)
+
+    _STATE = ("obs", "next_obs", "actions", "rewards", "terminated", "done", "success", "count", "episode_start")
+
+    def state_dict(self) -> dict[str, Tensor]:
+        used = int(self.count.max().clamp(max=self.row_capacity)) if self.num_rows else 0
+        return {k: (getattr(self, k)[:, :used] if getattr(self, k).dim() > 1 else getattr(self, k)).contiguous()
+                for k in self._STATE}
+
+    def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        for k in self._STATE:
+            value, target = state[k].to(self.device), getattr(self, k)
+            if target.dim() > 1 and value.shape[1] <= target.shape[1] and value.shape[0] == target.shape[0]:
+                target[:, :value.shape[1]] = value
+            elif target.shape == value.shape:
+                target.copy_(value)
+            else:
+                raise OGPOError(f"replay buffer checkpoint field {k} has shape {tuple(value.shape)}, "
+                                f"this buffer expects {tuple(target.shape)}; resume with the run's own config")

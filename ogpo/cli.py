@@ -1,0 +1,241 @@
+"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, demo."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from ogpo import OGPOError
+
+
+def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain")) -> None:
+    from ogpo.config import PRESETS, add_config_arguments
+
+    parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
+                        help="cpu: sized for a 2-core machine (default); paper: the reference defaults (needs a GPU)")
+    add_config_arguments(parser, sections)
+
+
+def _overrides(args: argparse.Namespace) -> dict:
+    from ogpo.config import overrides_from_args
+
+    out = overrides_from_args(args)
+    for flag in ("task", "algo", "seed", "device"):
+        if getattr(args, flag, None) is not None:
+            out[f"train.{flag}"] = getattr(args, flag)
+    return out
+
+
+def cmd_tasks(args) -> None:
+    from ogpo.envs.registry import all_tasks
+
+    print(f"{'task':<16}{'suite':<10}{'obs':>5}{'act':>5}{'steps':>7}  reward | demonstrations")
+    for task in all_tasks():
+        print(f"{task.name:<16}{task.suite:<10}{task.obs_dim:>5}{task.act_dim:>5}{task.max_episode_steps:>7}  "
+              f"{task.reward} | {task.demo_source}")
+
+
+def cmd_algos(args) -> None:
+    from ogpo.algos import ALGORITHMS
+
+    for name, (_, description) in ALGORITHMS.items():
+        print(f"{name:<10} [flow] {description}")
+
+
+def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None):
+    from ogpo.envs.registry import get_task
+
+    task = get_task(task_name)
+    if task.expert is None:
+        raise OGPOError(f"task {task_name!r} has no local scripted expert; pass a demonstration file with --demos")
+    demos = task.expert(episodes, seed)
+    if out is not None:
+        from ogpo.data.ogbench_npz import write_ogbench_npz
+
+        out.parent.mkdir(parents=True, exist_ok=True)
+        write_ogbench_npz(out, demos)
+    return demos
+
+
+def cmd_demos(args) -> None:
+    start = time.time()
+    demos = generate_demos(args.task, args.episodes, args.seed, Path(args.out))
+    print(json.dumps({"out": args.out, "episodes": demos.num_episodes, "steps": len(demos.observations),
+                      "expert_success_rate": float(demos.success.mean()), "seconds": round(time.time() - start, 1)}))
+
+
+def _load_or_generate(cfg, demos_path: str | None, run_dir: Path):
+    from ogpo.data import read_demos
+
+    if demos_path:
+        return read_demos(demos_path)
+    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed, run_dir / "demos.npz")
+
+
+def cmd_pretrain(args) -> dict:
+    from ogpo.config import build_config
+    from ogpo.train.pretrain import pretrain
+
+    cfg = build_config(args.preset, overrides=_overrides(args))
+    run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-bc-{time.strftime('%Y%m%d-%H%M%S')}")
+    demos = _load_or_generate(cfg, args.demos, run_dir)
+    summary = pretrain(cfg, run_dir, demos)
+    print(json.dumps({"run_dir": str(run_dir), **summary}))
+    return summary
+
+
+def finetune_config(args, policy_path: str):
+    from ogpo.config import RunConfig, apply_overrides, build_config
+    from ogpo.train.checkpoint import load_checkpoint
+
+    meta, _ = load_checkpoint(policy_path, groups=())
+    overrides = _overrides(args)
+    overrides.setdefault("train.task", meta["task"]["name"])
+    policy_overrides = {k: overrides.pop(k) for k in list(overrides) if k.startswith("policy.")}
+    cfg = build_config(args.preset, overrides=overrides)
+    cfg.policy = RunConfig.from_dict(meta["config"]).policy  # the network must be the one the checkpoint holds
+    return apply_overrides(cfg, policy_overrides)
+
+
+def cmd_finetune(args) -> dict:
+    from ogpo.train.online import finetune
+
+    if args.resume:
+        summary = finetune(None, args.resume, resume=True)  # the run's own config.json is used
+        print(json.dumps({"run_dir": args.resume, **summary}))
+        return summary
+    if not args.policy:
+        raise OGPOError("pass --policy BC_RUN_DIR (from `ogpo pretrain`) or --resume RUN_DIR")
+    cfg = finetune_config(args, args.policy)
+    run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-{cfg.train.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+    demos = None
+    if cfg.train.demos_in_buffer:
+        from ogpo.data import read_demos
+
+        demos = read_demos(args.demos or Path(args.policy) / "demos.npz")
+    summary = finetune(cfg, run_dir, init_checkpoint=args.policy, demos=demos)
+    print(json.dumps({"run_dir": str(run_dir), **summary}))
+    return summary
+
+
+def cmd_eval(args) -> dict:
+    import torch
+
+    from ogpo.envs.registry import get_task
+    from ogpo.train.evaluate import evaluate, load_acting_policy
+
+    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device)
+    task = get_task(meta["task"]["name"])
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device)
+    out = {"task": task.name, "checkpoint": str(args.checkpoint), "mode": args.mode,
+           "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
+           "return": result["eval/return"], "length": result["eval/length"]}
+    print(json.dumps(out))
+    return out
+
+
+def cmd_demo(args) -> dict:
+    """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
+    from ogpo.config import build_config
+    from ogpo.envs.registry import get_task
+    from ogpo.train.evaluate import evaluate, load_acting_policy
+    from ogpo.train.online import finetune
+    from ogpo.train.pretrain import pretrain
+
+    start = time.time()
+    root = Path(args.run_dir or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    overrides = _overrides(args)
+    cfg = build_config(args.preset, task=args.task, algo="ogpo+", overrides=overrides)
+    print(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
+    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed, root / "bc" / "demos.npz")
+    print(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
+    print(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
+    bc = pretrain(cfg, root / "bc", demos)
+    print(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
+    print(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
+    ft = finetune(cfg, root / "ogpo+", init_checkpoint=root / "bc")
+    print(f"[4/4] final evaluation ({args.final_episodes} episodes)")
+    policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
+    task = get_task(cfg.train.task)
+    final = evaluate(task, policy, normalizer, args.final_episodes, cfg.train.eval_envs, cfg.train.seed + 1000,
+                     cfg.train.eval_mode, cfg.train.device)
+    summary = {"task": task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
+               "final_success": final["eval/success_rate"], "final_episodes": final["eval/episodes"],
+               "env_steps": ft["env_steps"], "wall_time_s": round(time.time() - start, 1), "run_dir": str(root),
+               "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("tasks", help="list registered tasks").set_defaults(func=cmd_tasks)
+    sub.add_parser("algos", help="list fine-tuning methods").set_defaults(func=cmd_algos)
+
+    p = sub.add_parser("demos", help="generate scripted-expert demonstrations into a file (OGBench npz layout)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output .npz path")
+    p.set_defaults(func=cmd_demos)
+
+    p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow policy")
+    p.add_argument("--task")
+    p.add_argument("--demos", help="demonstration file; default: generate with the task's scripted expert")
+    p.add_argument("--run-dir")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device")
+    _config_parser(p, ("policy", "pretrain", "train"))
+    p.set_defaults(func=cmd_pretrain)
+
+    p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
+    p.add_argument("--algo", help="ogpo | ogpo+ | ogpo+ca (default ogpo+)")
+    p.add_argument("--policy", help="BC run directory or checkpoint")
+    p.add_argument("--resume", help="run directory to continue from its latest checkpoint")
+    p.add_argument("--demos", help="demonstrations for train.demos_in_buffer")
+    p.add_argument("--run-dir")
+    p.add_argument("--task")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device")
+    _config_parser(p, ("train", "policy", "critic", "actor"))
+    p.set_defaults(func=cmd_finetune)
+
+    p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes")
+    p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--envs", type=int, default=10)
+    p.add_argument("--mode", default="ode", choices=("ode", "sde"))
+    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=0)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("demo", help="the whole pipeline on cube-single: demos, clip-BC, OGPO+, evaluation, plot")
+    p.add_argument("--task", default="cube-single")
+    p.add_argument("--run-dir")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device")
+    p.add_argument("--final-episodes", type=int, default=50)
+    _config_parser(p)
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except OGPOError as err:
+        print(f"ogpo: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

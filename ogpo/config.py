@@ -1,0 +1,303 @@
+"""Typed run configuration: one dataclass per component, presets by name, and a CLI built from the fields.
+
+Every field carries a one-line docstring (the string literal right after it); `add_config_arguments` reads
+those docstrings from the source so they become the `--help` text of the matching `--section.field` flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import inspect
+import json
+from dataclasses import asdict, dataclass, field, fields
+from functools import cache
+from typing import Any, get_type_hints
+
+from ogpo import OGPOError
+
+
+@dataclass
+class PolicyConfig:
+    kind: str = "flow"
+    """Generative policy type (flow)."""
+    horizon: int = 4
+    """Action chunk length H executed open-loop per policy call."""
+    denoising_steps: int = 10
+    """Number K of denoising (Euler) steps per action."""
+    hidden_dim: int = 512
+    """Width of the velocity MLP."""
+    num_layers: int = 4
+    """Hidden layers of the velocity MLP."""
+    time_embed_dim: int = 32
+    """Size of the sinusoidal time embedding."""
+    sigma: float = 0.05
+    """Tapered SDE noise level: per-step std is sigma*sqrt(1-t_k)."""
+    clip_intermediate: bool = True
+    """Clip every denoising step's mean to [-1, 1] (reference default)."""
+    noise_clip: float = 3.0
+    """Clip SDE noise draws to +-this many stds (0 disables)."""
+    normalize_log_prob: bool = True
+    """Divide chain log-probs by K*D (per-dim, per-step ratio); false gives the paper's plain product."""
+
+
+@dataclass
+class CriticConfig:
+    num_critics: int = 10
+    """Ensemble size M."""
+    hidden_dim: int = 512
+    """Width of each critic MLP."""
+    num_layers: int = 4
+    """Hidden layers of each critic MLP."""
+    layer_norm: bool = True
+    """LayerNorm after every hidden layer."""
+    lr: float = 3e-4
+    """Critic learning rate."""
+    weight_decay: float = 1e-5
+    """AdamW weight decay of the critics."""
+    batch_size: int = 256
+    """Replay transitions per critic update."""
+    tau: float = 0.05
+    """EMA rate of the target critics."""
+    discount: float = 0.99
+    """Per-env-step discount gamma (chunk bootstrap uses gamma^H)."""
+    target_aggregation: str = "mean"
+    """How TD targets and actor scores combine the ensemble: mean or min."""
+    target_sample_mode: str = "sde"
+    """How the EMA actor samples next actions for TD targets: sde or ode."""
+
+
+@dataclass
+class ActorConfig:
+    lr: float = 4.5e-5
+    """Peak actor learning rate."""
+    lr_warmup: int = 2000
+    """Linear warm-up updates of the actor learning rate."""
+    lr_decay: int = 50000
+    """Cosine decay length (updates) after the warm-up."""
+    lr_end: float = 2e-5
+    """Actor learning rate after the cosine decay."""
+    grad_clip: float = 1000.0
+    """Actor gradient-norm clip."""
+    num_states: int = 256
+    """N_batch replay states per actor update."""
+    group_size: int = 32
+    """N_group denoising chains per state."""
+    clip_eps: float = 0.01
+    """PPO clip epsilon on the chain ratio."""
+    tau: float = 0.005
+    """EMA rate of the target (old) actor that samples chains and acts."""
+    advantage: str = "vanilla"
+    """Advantage over the ensemble: vanilla (aggregate then centre) or conservative (sign consensus)."""
+    extraction: str = "ppo"
+    """Policy extraction: ppo (clipped surrogate) or best_of_n (clone each state's top-scored chain)."""
+    drop_negative: bool = False
+    """Ablation: zero out negative advantages."""
+    group_std_norm: bool = False
+    """Ablation: divide advantages by the group std (GRPO style)."""
+    bc_weight: float = 0.0
+    """lambda_BC of the success-buffer cloning loss (OGPO+ uses 1.0)."""
+    bc_batch_size: int = 256
+    """Success-buffer transitions per cloning term."""
+    critic_on_success: bool = False
+    """Also train the critic on a success-buffer batch each update (OGPO+)."""
+
+
+@dataclass
+class PretrainConfig:
+    num_demos: int = 200
+    """Demonstration episodes to generate when no file is given."""
+    max_steps: int = 500_000
+    """Maximum BC gradient steps."""
+    batch_size: int = 256
+    """BC batch size."""
+    lr: float = 3e-4
+    """BC learning rate (AdamW)."""
+    eval_every: int = 5000
+    """BC gradient steps between evaluations."""
+    eval_episodes: int = 50
+    """Evaluation episodes per clip-BC check."""
+    clip_threshold: float = 0.45
+    """Stop BC once evaluated success reaches this (weak start); <=0 or >1 trains for max_steps."""
+
+
+@dataclass
+class TrainConfig:
+    task: str = "cube-single"
+    """Task name (see `ogpo tasks`)."""
+    algo: str = "ogpo+"
+    """Fine-tuning method: ogpo, ogpo+ or ogpo+ca."""
+    seed: int = 0
+    """Seed of networks, sampling and environment resets."""
+    device: str = "cpu"
+    """Torch device (cpu or cuda)."""
+    num_envs: int = 32
+    """Training environments stepped together."""
+    env_steps: int = 2_000_000
+    """Online environment steps to fine-tune for."""
+    warmup_env_steps: int = 10_000
+    """Environment steps collected before the first update."""
+    utd: float = 1.0
+    """Critic updates per environment step."""
+    actor_update_every: int = 1
+    """One actor update per this many critic updates."""
+    buffer_capacity: int = 2_000_000
+    """Replay capacity in environment steps."""
+    demos_in_buffer: bool = False
+    """Put the demonstrations into the online replay buffer (off in the paper's setting)."""
+    eval_every: int = 10_000
+    """Environment steps between evaluations."""
+    eval_episodes: int = 64
+    """Episodes per evaluation."""
+    eval_envs: int = 32
+    """Parallel environments used by evaluation."""
+    eval_mode: str = "ode"
+    """Sampling used by evaluation: ode or sde."""
+    checkpoint_every: int = 50_000
+    """Environment steps between checkpoints (each at an episode boundary of every env)."""
+    keep_checkpoints: int = 2
+    """How many recent checkpoints to keep on disk."""
+    log_every: int = 1000
+    """Environment steps between training-metric rows."""
+    threads: int = 0
+    """torch CPU threads (0 keeps torch's default)."""
+
+
+@dataclass
+class RunConfig:
+    preset: str = "paper"
+    """Preset the run started from (cpu or paper)."""
+    train: TrainConfig = field(default_factory=TrainConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+    pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "RunConfig":
+        cfg = cls(preset=data.get("preset", "paper"))
+        for section in SECTIONS:
+            apply_overrides(cfg, {f"{section}.{k}": v for k, v in data.get(section, {}).items()})
+        return cfg
+
+
+SECTIONS = ("train", "policy", "critic", "actor", "pretrain")
+
+# The paper preset is the dataclass defaults (REFERENCE.md section 3). The CPU preset keeps the algorithm and
+# shrinks compute so a 2-core machine fine-tunes cube-single in minutes.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {
+        "train.num_envs": 8, "train.env_steps": 40_000, "train.warmup_env_steps": 2_000, "train.utd": 0.125,
+        "train.actor_update_every": 1, "train.buffer_capacity": 200_000, "train.eval_every": 5_000,
+        "train.eval_episodes": 50, "train.eval_envs": 10, "train.checkpoint_every": 10_000, "train.log_every": 500,
+        "policy.hidden_dim": 256, "policy.num_layers": 3, "policy.denoising_steps": 10,
+        "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 10,
+        "actor.num_states": 64, "actor.group_size": 8, "actor.lr": 1e-4, "actor.lr_warmup": 200,
+        "actor.lr_decay": 10_000, "actor.lr_end": 3e-5, "actor.tau": 0.02, "actor.bc_batch_size": 128,
+        "critic.batch_size": 256, "critic.tau": 0.05,
+        "pretrain.max_steps": 20_000, "pretrain.eval_every": 500, "pretrain.eval_episodes": 50,
+        "pretrain.num_demos": 100,
+    },
+}
+
+ALGO_PRESETS: dict[str, dict[str, Any]] = {
+    "ogpo": {"actor.bc_weight": 0.0, "actor.advantage": "vanilla", "actor.critic_on_success": False},
+    "ogpo+": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
+    "ogpo+ca": {"actor.bc_weight": 1.0, "actor.advantage": "conservative", "actor.critic_on_success": True},
+}
+
+CHOICES: dict[str, tuple[str, ...]] = {
+    "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow",),
+    "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
+    "actor.advantage": ("vanilla", "conservative"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
+}
+
+
+def _convert(value: Any, kind: type, key: str) -> Any:
+    if kind is bool and isinstance(value, str):
+        if value.lower() in ("1", "true", "yes", "on"):
+            return True
+        if value.lower() in ("0", "false", "no", "off"):
+            return False
+        raise OGPOError(f"{key}: expected true/false, got {value!r}")
+    try:
+        return kind(value)
+    except (TypeError, ValueError) as err:
+        raise OGPOError(f"{key}: expected {kind.__name__}, got {value!r}") from err
+
+
+def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
+    """Set `section.field` keys on cfg in place, type-checked, with choices validated."""
+    for key, value in overrides.items():
+        if key == "preset":
+            cfg.preset = _convert(value, str, key)
+            continue
+        section, _, name = key.partition(".")
+        if section not in SECTIONS:
+            raise OGPOError(f"unknown config key {key!r}; sections are {', '.join(SECTIONS)}")
+        target = getattr(cfg, section)
+        hints = get_type_hints(type(target))
+        if name not in hints:
+            raise OGPOError(f"unknown config key {key!r}; {section} has {', '.join(hints)}")
+        converted = _convert(value, hints[name], key)
+        if key in CHOICES and converted not in CHOICES[key]:
+            raise OGPOError(f"{key}: unknown value {converted!r}; choose one of {', '.join(CHOICES[key])}")
+        setattr(target, name, converted)
+    return cfg
+
+
+def build_config(preset: str = "cpu", task: str | None = None, algo: str | None = None,
+                 overrides: dict[str, Any] | None = None) -> RunConfig:
+    """Defaults -> preset -> task defaults for that preset -> algorithm switches -> explicit overrides."""
+    from ogpo.envs.registry import get_task
+
+    if preset not in PRESETS:
+        raise OGPOError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    cfg = RunConfig(preset=preset)
+    apply_overrides(cfg, PRESETS[preset])
+    overrides = dict(overrides or {})
+    cfg.train.task = task or overrides.pop("train.task", cfg.train.task)
+    apply_overrides(cfg, get_task(cfg.train.task).defaults.get(preset, {}))
+    cfg.train.algo = algo or overrides.pop("train.algo", cfg.train.algo)
+    if cfg.train.algo not in ALGO_PRESETS:
+        raise OGPOError(f"unknown algorithm {cfg.train.algo!r}; choose one of {', '.join(ALGO_PRESETS)} (see `ogpo algos`)")
+    apply_overrides(cfg, ALGO_PRESETS[cfg.train.algo])
+    return apply_overrides(cfg, overrides)
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """Map each dataclass field to the docstring literal that follows it in the class body."""
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    docs = {}
+    for node, following in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant):
+            docs[node.target.id] = str(following.value.value)
+    return docs
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS) -> None:
+    """One `--section.field` flag per config field, help from its docstring; unset flags stay None."""
+    defaults = RunConfig()
+    for section in sections:
+        group = parser.add_argument_group(f"{section} options")
+        obj = getattr(defaults, section)
+        docs = field_docs(type(obj))
+        for f in fields(obj):
+            key = f"{section}.{f.name}"
+            choices = f" {{{','.join(CHOICES[key])}}}" if key in CHOICES else ""
+            group.add_argument(f"--{key}", dest=key, default=None, metavar=f.type.upper() if isinstance(f.type, str) else "V",
+                               help=f"{docs.get(f.name, '')}{choices} (paper default: {getattr(obj, f.name)})")
+
+
+def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    return {k: v for k, v in vars(args).items() if "." in k and v is not None}
+
+
+def dumps(cfg: RunConfig) -> str:
+    return json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
+

@@ -1,0 +1,86 @@
+"""Critic ensemble Q_m(s, a_chunk), m = 1..M, evaluated for all heads in one batched call, and its TD update.
+
+Each head is a LayerNorm MLP; the M heads' weights are stacked so every layer is one batched matmul
+(`torch.baddbmm`) over [M, N, in] -> [M, N, out]. There is no Python loop over heads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ogpo.config import CriticConfig
+
+
+class EnsembleLinear(nn.Module):
+    def __init__(self, num_heads: int, in_dim: int, out_dim: int):
+        super().__init__()
+        bound = 1.0 / math.sqrt(in_dim)  # nn.Linear's default init, per head
+        self.weight = nn.Parameter(torch.empty(num_heads, in_dim, out_dim).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(num_heads, 1, out_dim).uniform_(-bound, bound))
+
+    def forward(self, x: Tensor) -> Tensor:  # [M, N, in] -> [M, N, out]
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class EnsembleLayerNorm(nn.Module):
+    def __init__(self, num_heads: int, dim: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(num_heads, 1, dim))
+        self.bias = nn.Parameter(torch.zeros(num_heads, 1, dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
+
+
+class CriticEnsemble(nn.Module):
+    def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig):
+        super().__init__()
+        self.num_heads = cfg.num_critics
+        layers: list[nn.Module] = []
+        in_dim = obs_dim + chunk_dim
+        for _ in range(cfg.num_layers):
+            layers.append(EnsembleLinear(self.num_heads, in_dim, cfg.hidden_dim))
+            if cfg.layer_norm:
+                layers.append(EnsembleLayerNorm(self.num_heads, cfg.hidden_dim))
+            layers.append(nn.SiLU())
+            in_dim = cfg.hidden_dim
+        layers.append(EnsembleLinear(self.num_heads, in_dim, 1))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, obs: Tensor, actions: Tensor) -> Tensor:
+        """obs [N, O], actions [N, D] -> Q [M, N]."""
+        x = torch.cat([obs, actions], dim=-1)
+        return self.net(x.expand(self.num_heads, *x.shape)).squeeze(-1)
+
+
+def aggregate(q: Tensor, how: str) -> Tensor:
+    """Combine heads: q [M, ...] -> [...] by mean or min."""
+    if how == "mean":
+        return q.mean(0)
+    if how == "min":
+        return q.min(0).values
+    raise ValueError(f"unknown ensemble aggregation {how!r}")
+
+
+def td_target(reward_sum: Tensor, bootstrap: Tensor, next_q: Tensor, how: str) -> Tensor:
+    """y = sum_{j<L} gamma^j r_{t+j} + gamma^L * (1 - terminal) * agg_m Qtarg_m(s_{t+L}, a').
+
+    reward_sum [B] is the discounted reward over the L <= H valid steps of the chunk; bootstrap [B] is
+    gamma^L * (1 - terminal), already zero when the episode terminated inside the chunk; next_q [M, B].
+    """
+    return reward_sum + bootstrap * aggregate(next_q, how)
+
+
+def critic_loss(q: Tensor, target: Tensor) -> Tensor:
+    """Sum over heads of each head's mean squared TD error: q [M, B], target [B]."""
+    return (q - target).pow(2).mean(-1).sum()
+
+
+@torch.no_grad()
+def ema_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) * target + tau * source, for all parameters at once."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)

@@ -1,0 +1,98 @@
+"""The chain interface every generative control policy (GCP) implements, and the networks they share.
+
+Latent index convention: `latents[..., 0, :]` is the initial noise and `latents[..., K, :]` the final action,
+so step k maps latent k to latent k+1. OGPO, and every method that extracts a policy from denoising chains,
+only ever touches `sample`, `sample_chain`, `chain_log_prob` and `bc_loss`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+
+@dataclass
+class Chain:
+    """Denoising chains sampled from a policy, kept as data (no autograd graph)."""
+
+    latents: Tensor  # [B, G, K+1, D]
+    log_prob: Tensor  # [B, G], chain log-prob under the sampling policy (normalised as configured)
+
+    @property
+    def actions(self) -> Tensor:  # [B, G, D], the executable action chunk
+        return self.latents[:, :, -1].clamp(-1.0, 1.0)
+
+
+class GenerativePolicy(nn.Module):
+    """Maps observations [B, O] to flattened action chunks [B, D = H*A] in [-1, 1] by K stochastic steps."""
+
+    obs_dim: int
+    act_dim: int
+    horizon: int
+    num_steps: int
+
+    @property
+    def chunk_dim(self) -> int:
+        return self.horizon * self.act_dim
+
+    def bc_loss(self, obs: Tensor, actions: Tensor) -> Tensor:
+        """Generative (behaviour-cloning) loss on obs [B, O], actions [B, D]; a scalar."""
+        raise NotImplementedError
+
+    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None) -> Chain:
+        """Roll `group_size` chains per observation without autograd."""
+        raise NotImplementedError
+
+    def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
+        """Log-prob [B, G] of stored latents [B, G, K+1, D] under this policy, all K steps in one batched pass."""
+        raise NotImplementedError
+
+    @torch.no_grad()
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+        """One action chunk per observation: [B, D] in [-1, 1]."""
+        return self.sample_chain(obs, 1, mode, generator).actions[:, 0]
+
+
+def gaussian_log_prob(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:
+    """Elementwise log N(x; mean, std^2)."""
+    return -0.5 * ((x - mean) / std) ** 2 - std.log() - 0.5 * math.log(2 * math.pi)
+
+
+def sinusoidal_embedding(t: Tensor, dim: int) -> Tensor:
+    """t [...] in [0, 1] -> [..., dim] sin/cos features at geometric frequencies."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, device=t.device, dtype=t.dtype) / max(half - 1, 1))
+    angles = t[..., None] * 1000.0 * freqs
+    return torch.cat([angles.sin(), angles.cos()], dim=-1)
+
+
+def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(num_layers):
+        layers += [nn.Linear(in_dim if i == 0 else hidden_dim, hidden_dim), nn.SiLU()]
+    layers.append(nn.Linear(hidden_dim if num_layers else in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class ConditionalMLP(nn.Module):
+    """f(x, t, obs) with the first layer split by input.
+
+    Equivalent to one Linear on concat(x, emb(t), obs), but the obs and time terms are computed once per
+    distinct observation / time and broadcast, so scoring many chains per state costs only the x term.
+    """
+
+    def __init__(self, x_dim: int, obs_dim: int, time_dim: int, hidden_dim: int, num_layers: int, out_dim: int):
+        super().__init__()
+        self.time_dim = time_dim
+        self.x_in = nn.Linear(x_dim, hidden_dim)
+        self.obs_in = nn.Linear(obs_dim, hidden_dim, bias=False)
+        self.time_in = nn.Linear(time_dim, hidden_dim, bias=False)
+        self.trunk = nn.Sequential(nn.SiLU(), *list(mlp(hidden_dim, hidden_dim, num_layers - 1, out_dim)))
+
+    def forward(self, x: Tensor, t: Tensor, obs: Tensor) -> Tensor:
+        """x [..., X]; t and obs broadcastable to x's leading dims: t [...], obs [..., O]."""
+        hidden = self.x_in(x) + self.obs_in(obs) + self.time_in(sinusoidal_embedding(t, self.time_dim))
+        return self.trunk(hidden)

@@ -1,0 +1,63 @@
+"""The one evaluation code path, used by clip-BC, by fine-tuning and by `ogpo eval`.
+
+Protocol: `episodes` episodes spread over `num_envs` parallel envs, each episode reset with a fixed seed
+derived from `seed`, so every evaluation of a run sees the same initial states; the policy samples with its
+own generator, so evaluating never changes the training RNG. success_rate = successful episodes / episodes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ogpo.envs.registry import Task
+from ogpo.envs.vector import VecEnv
+from ogpo.normalization import Normalizer
+from ogpo.policies import GenerativePolicy
+
+
+@torch.no_grad()
+def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episodes: int, num_envs: int,
+             seed: int, mode: str = "ode", device: torch.device | str = "cpu") -> dict[str, float]:
+    num_envs = max(1, min(num_envs, episodes))
+    envs = VecEnv(task, num_envs, seed)
+    quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
+    envs.start(quota)
+    generator = torch.Generator(device).manual_seed(seed)
+    records = []
+    while not envs.all_idle:
+        running = np.flatnonzero(envs.running)
+        chunks = policy.sample(normalizer.obs(envs.obs[running], device), mode, generator)
+        actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
+        actions[running] = normalizer.actions_to_env(chunks)
+        records += envs.step_chunk(actions).finished
+    envs.close()
+    return {
+        "eval/success_rate": float(np.mean([r.success for r in records])),
+        "eval/episodes": len(records),
+        "eval/return": float(np.mean([r.ret for r in records])),
+        "eval/length": float(np.mean([r.length for r in records])),
+    }
+
+
+def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy, Normalizer, dict]:
+    """Rebuild the policy that acts (EMA target after fine-tuning, the BC net after pretraining) from any
+    checkpoint, with its normaliser and metadata; no extra flags needed."""
+    from ogpo import OGPOError
+    from ogpo.config import RunConfig
+    from ogpo.envs.registry import get_task
+    from ogpo.policies import make_policy
+    from ogpo.train.checkpoint import load_checkpoint
+
+    meta, _ = load_checkpoint(path, groups=())
+    acting = meta.get("acting_policy", "policy")
+    _, states = load_checkpoint(path, groups=(acting,))
+    cfg = RunConfig.from_dict(meta["config"])
+    task = get_task(meta["task"]["name"])
+    if (task.obs_dim, task.act_dim) != (meta["task"]["obs_dim"], meta["task"]["act_dim"]):
+        raise OGPOError(f"checkpoint {path} was saved for {meta['task']['name']} with observation/action sizes "
+                        f"{meta['task']['obs_dim']}/{meta['task']['act_dim']}, the registered task now has "
+                        f"{task.obs_dim}/{task.act_dim}")
+    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    policy.load_state_dict(states[acting])
+    return policy.eval(), Normalizer.from_dict(meta["normalizer"]), meta

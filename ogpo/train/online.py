@@ -1,0 +1,230 @@
+"""The online fine-tuning loop: act in chunks, store every env step, update after warm-up at the UTD ratio,
+evaluate on a fixed cadence, checkpoint at episode boundaries, and resume exactly.
+
+Checkpoints are taken when every training env sits at an episode boundary: at the checkpoint cadence the envs
+stop starting new episodes, finish their current ones (their steps still count and still train), and the
+checkpoint is written once all are idle. The environments then hold no state that the checkpoint lacks, so a
+resumed run continues exactly as an uninterrupted one (same env seeds, RNG, buffer, optimisers, metric rows).
+"""
+
+from __future__ import annotations
+
+import random
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ogpo import OGPOError
+from ogpo.algos import make_algorithm
+from ogpo.buffers import ReplayBuffer
+from ogpo.config import RunConfig
+from ogpo.data.demoset import DemoSet
+from ogpo.envs.registry import get_task
+from ogpo.envs.vector import ChunkSteps, VecEnv
+from ogpo.normalization import Normalizer
+from ogpo.policies import make_policy
+from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
+from ogpo.train.evaluate import evaluate
+from ogpo.train.rundir import RunDir, plot_success
+from ogpo.utils import seed_everything, task_metadata
+
+
+@dataclass
+class LoopState:
+    env_steps: int = 0
+    update_credit: float = 0.0
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    next_log: int = 0
+    episodes: int = 0
+    time_s: float = 0.0
+    last_eval_steps: int = -1
+    complete: bool = False
+    window: dict = field(default_factory=lambda: {"episodes": 0, "successes": 0, "return": 0.0})
+
+
+def _rng_state() -> tuple[dict, dict]:
+    tensors = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        tensors["cuda"] = torch.cuda.get_rng_state()
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return tensors, {"numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]], "python": [py_state[0], list(py_state[1]), py_state[2]]}
+
+
+def _set_rng_state(tensors: dict, meta: dict) -> None:
+    torch.set_rng_state(tensors["torch"])
+    if "cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["cuda"])
+    name, keys, *rest = meta["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
+    version, internal, gauss = meta["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, device: torch.device) -> None:
+    for j in range(chunk.stepped.shape[0]):
+        rows = np.flatnonzero(chunk.stepped[j])
+        if len(rows) == 0:
+            continue
+        replay.add(torch.as_tensor(rows, device=device), normalizer.obs(chunk.obs[j, rows], device),
+                   normalizer.actions_from_env(chunk.actions[j, rows], device),
+                   torch.as_tensor(chunk.rewards[j, rows], device=device),
+                   torch.as_tensor(chunk.terminated[j, rows], device=device),
+                   torch.as_tensor(chunk.truncated[j, rows], device=device),
+                   normalizer.obs(chunk.next_obs[j, rows], device),
+                   torch.as_tensor(chunk.success[j, rows], device=device))
+
+
+def add_demos(replay: ReplayBuffer, row: int, demos: DemoSet, normalizer: Normalizer, device: torch.device) -> None:
+    ends = torch.as_tensor(demos.episode_ends, device=device)
+    replay.add_episodes(row, normalizer.obs(demos.observations, device), normalizer.actions_from_env(demos.actions, device),
+                        torch.as_tensor(demos.rewards, device=device), ends, torch.as_tensor(demos.success, device=device),
+                        torch.as_tensor(demos.success, device=device))
+
+
+def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str | None = None, resume: bool = False,
+             demos: DemoSet | None = None, progress: bool = True, stop_after_env_steps: int | None = None) -> dict:
+    """Fine-tune from a BC checkpoint (or resume `run_path`). `stop_after_env_steps` simulates an interruption."""
+    if resume:
+        meta, states = load_checkpoint(run_path)
+        run = RunDir.open_existing(run_path, purge_step=meta["loop"]["env_steps"])
+        cfg = run.cfg  # a resumed run always continues under its own resolved config
+        run.truncate_rows(meta["metric_rows"])
+        normalizer = Normalizer.from_dict(meta["normalizer"])
+    t = cfg.train
+    task = get_task(t.task)
+    device = torch.device(t.device)
+    seed_everything(t.seed, t.threads)
+    if not resume:
+        if init_checkpoint is None:
+            raise OGPOError("fine-tuning needs a BC checkpoint: pass --policy RUN_DIR (from `ogpo pretrain`) or --resume")
+        init_meta, init_states = load_checkpoint(init_checkpoint, groups=("policy",))
+        if init_meta["task"]["name"] != task.name:
+            raise OGPOError(f"the BC checkpoint {init_checkpoint} was trained on {init_meta['task']['name']!r}, "
+                            f"not {task.name!r}; pass --task {init_meta['task']['name']} or a matching checkpoint")
+        normalizer = Normalizer.from_dict(init_meta["normalizer"])
+        run = RunDir(run_path, cfg)
+    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
+    if not resume:
+        policy.load_state_dict(init_states["policy"])
+    algo = make_algorithm(policy, cfg, device)
+    rows = t.num_envs + (1 if t.demos_in_buffer else 0)
+    replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
+    envs = VecEnv(task, t.num_envs, t.seed)
+    state = LoopState(next_eval=0, next_checkpoint=t.checkpoint_every, next_log=t.log_every)
+    if resume:
+        algo.load_state_dict({**states["algo"], **{k: states[k] for k in algo.modules()}})
+        replay.load_state_dict(states["buffer"])
+        envs.load_state_dict(meta["envs"])
+        state = LoopState(**meta["loop"])
+        _set_rng_state(states["rng"], meta["rng"])
+    elif t.demos_in_buffer:
+        if demos is None:
+            raise OGPOError("train.demos_in_buffer is set but no demonstrations were given (pass --demos)")
+        add_demos(replay, t.num_envs, demos, normalizer, device)
+
+    meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
+                 "task": task_metadata(task), "acting_policy": "policy_target"}
+
+    def run_eval() -> dict:
+        result = evaluate(task, algo.policy_target, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device)
+        state.last_eval_steps = state.env_steps
+        return run.log("online", state.env_steps, result, time_offset=state.time_s)
+
+    def checkpoint() -> None:
+        rng_tensors, rng_meta = _rng_state()
+        algo_state = algo.state_dict()
+        groups = {**{k: algo_state.pop(k) for k in algo.modules()}, "algo": algo_state, "buffer": replay.state_dict(),
+                  "rng": rng_tensors}
+        loop = {**asdict(state), "time_s": state.time_s + run.elapsed()}  # wall time summed over resumed segments
+        save_checkpoint(run.checkpoints, str(state.env_steps), groups,
+                        {**meta_base, "loop": loop, "envs": envs.state_dict(), "rng": rng_meta,
+                         "metric_rows": run.num_rows}, keep=t.keep_checkpoints)
+
+    sums: dict[str, torch.Tensor] = defaultdict(float)
+    num_updates = 0
+
+    def log_train() -> None:
+        nonlocal sums, num_updates
+        w = state.window
+        values = {k: v / num_updates for k, v in sums.items()} if num_updates else {}
+        if w["episodes"]:
+            values.update({"train/success_rate": w["successes"] / w["episodes"], "train/return": w["return"] / w["episodes"]})
+        values.update({"train/episodes": state.episodes, "train/updates": algo.critic_updates,
+                       "train/success_buffer": replay.num_successful})
+        run.log("online", state.env_steps, values, time_offset=state.time_s)
+        sums, num_updates = defaultdict(float), 0
+        state.window = {"episodes": 0, "successes": 0, "return": 0.0}
+
+    if not resume:
+        run_eval()  # the BC start, at env step 0
+        state.next_eval = t.eval_every
+    obs_running = envs.start()
+    bar = tqdm(total=t.env_steps, initial=min(state.env_steps, t.env_steps), desc=f"{t.algo} {task.name}",
+               disable=not progress, mininterval=2, unit="step")
+    draining = False
+    try:
+        while not state.complete and (state.env_steps < t.env_steps or draining):
+            if draining and envs.all_idle:
+                if state.env_steps >= t.env_steps:
+                    break  # the final checkpoint follows the final evaluation below
+                log_train()
+                checkpoint()
+                state.next_checkpoint += t.checkpoint_every
+                draining = False
+                envs.start()
+                if stop_after_env_steps is not None and state.env_steps >= stop_after_env_steps:
+                    return {"interrupted_at": state.env_steps}
+                continue
+            with torch.no_grad():
+                chunks = algo.act(normalizer.obs(obs_running, device), "sde")
+            chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
+            add_chunk(replay, chunk, normalizer, device)
+            steps = chunk.num_steps
+            state.env_steps += steps
+            bar.update(steps)
+            for record in chunk.finished:
+                state.episodes += 1
+                state.window["episodes"] += 1
+                state.window["successes"] += int(record.success)
+                state.window["return"] += record.ret
+            if state.env_steps >= t.warmup_env_steps:
+                state.update_credit += steps * t.utd
+                while state.update_credit >= 1:
+                    state.update_credit -= 1
+                    metrics = algo.update(replay, with_actor=algo.critic_updates % t.actor_update_every == 0)
+                    for k, v in metrics.items():
+                        sums[k] = sums[k] + v
+                    num_updates += 1
+            if state.env_steps >= state.next_log:
+                log_train()
+                state.next_log += t.log_every
+            if state.env_steps >= state.next_eval:
+                row = run_eval()
+                state.next_eval += t.eval_every
+                bar.set_postfix(success=f"{row['eval/success_rate']:.2f}")
+            if not draining and (state.env_steps >= state.next_checkpoint or state.env_steps >= t.env_steps):
+                envs.drain()
+                draining = True
+        if not state.complete:
+            if state.last_eval_steps != state.env_steps:
+                run_eval()
+            log_train()
+            state.complete = True
+            checkpoint()
+    finally:
+        bar.close()
+        envs.close()
+        run.close()
+    rows_all = run.rows()
+    plot_success([r for r in rows_all if r["phase"] == "online"], run.path / "success_vs_env_steps.png", "env_steps",
+                 f"{t.algo} on {task.name}")
+    evals = [r for r in rows_all if "eval/success_rate" in r and r["phase"] == "online"]
+    return {"env_steps": state.env_steps, "start_success": evals[0]["eval/success_rate"],
+            "final_success": evals[-1]["eval/success_rate"], "eval_episodes": evals[-1]["eval/episodes"],
+            "checkpoint": str(run.checkpoints / str(state.env_steps)), "updates": algo.critic_updates}

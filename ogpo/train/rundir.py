@@ -1,0 +1,120 @@
+"""The self-describing run directory: resolved config, metrics.jsonl, TensorBoard events, checkpoints, plots."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from ogpo import OGPOError
+from ogpo.config import RunConfig
+from ogpo.train.checkpoint import write_json_atomic
+
+
+def to_float(value) -> float:
+    return float(value.item() if hasattr(value, "item") else value)
+
+
+class RunDir:
+    """Owns one run's files. Metric rows always carry `env_steps`, `phase` and `time_s`."""
+
+    def __init__(self, path: Path | str, cfg: RunConfig, resume: bool = False, purge_step: int | None = None):
+        self.path = Path(path)
+        self.cfg = cfg
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.checkpoints = self.path / "checkpoints"
+        self.metrics_path = self.path / "metrics.jsonl"
+        if not resume:
+            if self.metrics_path.exists() and self.metrics_path.stat().st_size:
+                raise OGPOError(f"{self.path} already holds a run; pass --resume to continue it or choose a new --run-dir")
+            write_json_atomic(self.path / "config.json", cfg.to_dict())
+        self.num_rows = self._count_rows()
+        self._start = time.time()
+        self._writer = None
+        self._purge_step = purge_step
+
+    @classmethod
+    def open_existing(cls, path: Path | str, purge_step: int | None = None) -> "RunDir":
+        path = Path(path)
+        if not (path / "config.json").exists():
+            raise OGPOError(f"{path} is not a run directory (no config.json); nothing to resume")
+        return cls(path, RunConfig.from_dict(json.loads((path / "config.json").read_text())), resume=True,
+                   purge_step=purge_step)
+
+    @property
+    def writer(self):
+        if self._writer is None:  # TensorBoard is imported only when a run actually logs
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.path), purge_step=self._purge_step)
+        return self._writer
+
+    def _count_rows(self) -> int:
+        if not self.metrics_path.exists():
+            return 0
+        with self.metrics_path.open() as f:
+            return sum(1 for _ in f)
+
+    def rows(self) -> list[dict]:
+        if not self.metrics_path.exists():
+            return []
+        with self.metrics_path.open() as f:
+            return [json.loads(line) for line in f if line.strip()]
+
+    def truncate_rows(self, num_rows: int) -> None:
+        """Drop rows written after a checkpoint so a resumed run neither loses nor repeats one."""
+        kept = self.rows()[:num_rows]
+        fd, tmp = tempfile.mkstemp(dir=self.path, prefix=".metrics.")
+        with os.fdopen(fd, "w") as f:
+            f.writelines(json.dumps(r) + "\n" for r in kept)
+        os.replace(tmp, self.metrics_path)
+        self.num_rows = len(kept)
+
+    def log(self, phase: str, env_steps: int, values: dict, step: int | None = None, time_offset: float = 0.0) -> dict:
+        """Append a metric row (flushed at once) and mirror its numbers to TensorBoard at `step` (default env_steps)."""
+        row = {"phase": phase, "env_steps": int(env_steps), "time_s": round(time_offset + time.time() - self._start, 3)}
+        row.update({k: (to_float(v) if not isinstance(v, (str, bool)) else v) for k, v in values.items()})
+        with self.metrics_path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+        self.num_rows += 1
+        for key, value in row.items():
+            if key not in ("phase", "env_steps", "time_s") and isinstance(value, float) and math.isfinite(value):
+                self.writer.add_scalar(f"{phase}/{key}", value, step if step is not None else env_steps)
+        self.writer.flush()
+        return row
+
+    def elapsed(self) -> float:
+        return time.time() - self._start
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.close()
+
+
+def plot_success(rows: list[dict], path: Path, x_key: str, title: str) -> Path | None:
+    """Line plot of eval/success_rate against x_key for the evaluation rows; returns the file or None."""
+    points = [(r[x_key], r["eval/success_rate"]) for r in rows if "eval/success_rate" in r and x_key in r]
+    if not points:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xs, ys = zip(*points)
+    episodes = next((r["eval/episodes"] for r in rows if "eval/episodes" in r), None)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(xs, ys, marker="o")
+    ax.set_xlabel(x_key.replace("_", " "))
+    ax.set_ylabel(f"success rate ({int(episodes)} eval episodes)" if episodes else "success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
