@@ -135,16 +135,21 @@ class ReplayBuffer:
 
     def state_dict(self) -> dict[str, Tensor]:
         used = int(self.count.max().clamp(max=self.row_capacity)) if self.num_rows else 0
-        return {k: (getattr(self, k)[:, :used] if getattr(self, k).dim() > 1 else getattr(self, k)).contiguous()
-                for k in self._STATE}
+        state = {k: (getattr(self, k)[:, :used] if getattr(self, k).dim() > 1 else getattr(self, k)).contiguous()
+                 for k in self._STATE}
+        state["row_capacity"] = torch.tensor(self.row_capacity)
+        return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
+        # Slots are time % row_capacity, so a saved ring is only meaningful in a buffer of the same geometry.
+        saved = (int(state["count"].numel()), int(state["row_capacity"]))
+        if saved != (self.num_rows, self.row_capacity):
+            raise OGPOError(f"replay buffer checkpoint has {saved[0]} rows of {saved[1]} steps, this buffer has "
+                            f"{self.num_rows} rows of {self.row_capacity}; resume with the run's own config "
+                            "(train.num_envs and train.buffer_capacity)")
         for k in self._STATE:
             value, target = state[k].to(self.device), getattr(self, k)
-            if target.dim() > 1 and value.shape[1] <= target.shape[1] and value.shape[0] == target.shape[0]:
+            if target.dim() > 1:
                 target[:, :value.shape[1]] = value
-            elif target.shape == value.shape:
-                target.copy_(value)
             else:
-                raise OGPOError(f"replay buffer checkpoint field {k} has shape {tuple(value.shape)}, "
-                                f"this buffer expects {tuple(target.shape)}; resume with the run's own config")
+                target.copy_(value)

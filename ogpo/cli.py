@@ -10,6 +10,11 @@ from pathlib import Path
 
 from ogpo import OGPOError
 
+# Demonstrations, training envs (seed), evaluation (seed + 1) and the final demo evaluation use disjoint reset
+# seeds, so no evaluated episode starts from a demonstrated initial state.
+DEMO_SEED_OFFSET = 2
+FINAL_EVAL_SEED_OFFSET = 1000
+
 
 def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain")) -> None:
     from ogpo.config import PRESETS, add_config_arguments
@@ -72,7 +77,7 @@ def _load_or_generate(cfg, demos_path: str | None, run_dir: Path):
 
     if demos_path:
         return read_demos(demos_path)
-    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed, run_dir / "demos.npz")
+    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, run_dir / "demos.npz")
 
 
 def cmd_pretrain(args) -> dict:
@@ -152,7 +157,7 @@ def cmd_demo(args) -> dict:
     overrides = _overrides(args)
     cfg = build_config(args.preset, task=args.task, algo="ogpo+", overrides=overrides)
     print(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
-    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed, root / "bc" / "demos.npz")
+    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc" / "demos.npz")
     print(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
     print(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
     bc = pretrain(cfg, root / "bc", demos)
@@ -162,7 +167,7 @@ def cmd_demo(args) -> dict:
     print(f"[4/4] final evaluation ({args.final_episodes} episodes)")
     policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
     task = get_task(cfg.train.task)
-    final = evaluate(task, policy, normalizer, args.final_episodes, cfg.train.eval_envs, cfg.train.seed + 1000,
+    final = evaluate(task, policy, normalizer, args.final_episodes, cfg.train.eval_envs, cfg.train.seed + FINAL_EVAL_SEED_OFFSET,
                      cfg.train.eval_mode, cfg.train.device)
     summary = {"task": task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
                "final_success": final["eval/success_rate"], "final_episodes": final["eval/episodes"],

@@ -100,7 +100,7 @@ class ActorConfig:
     bc_batch_size: int = 256
     """Success-buffer transitions per cloning term."""
     critic_on_success: bool = False
-    """Also train the critic on a success-buffer batch each update (OGPO+)."""
+    """Draw half of each critic batch from the success buffer once it has data (OGPO+)."""
 
 
 @dataclass
@@ -195,7 +195,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train.actor_update_every": 1, "train.buffer_capacity": 200_000, "train.eval_every": 5_000,
         "train.eval_episodes": 50, "train.eval_envs": 10, "train.checkpoint_every": 10_000, "train.log_every": 500,
         "policy.hidden_dim": 256, "policy.num_layers": 3, "policy.denoising_steps": 10,
-        "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 10,
+        "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 5,
         "actor.num_states": 64, "actor.group_size": 8, "actor.lr": 1e-4, "actor.lr_warmup": 200,
         "actor.lr_decay": 10_000, "actor.lr_end": 3e-5, "actor.tau": 0.02, "actor.bc_batch_size": 128,
         "critic.batch_size": 256, "critic.tau": 0.05,

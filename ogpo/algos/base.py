@@ -50,8 +50,10 @@ class Algorithm:
         self.policy_target = copy.deepcopy(self.policy).requires_grad_(False)
         self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay)
-        self.actor_opt = torch.optim.AdamW(self.policy.parameters(), lr=cfg.actor.lr, weight_decay=0.0)
+        # Fused AdamW updates all tensors in one kernel (2-3x faster than the per-parameter loop on CPU too).
+        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay,
+                                            fused=True)
+        self.actor_opt = torch.optim.AdamW(self.policy.parameters(), lr=cfg.actor.lr, weight_decay=0.0, fused=True)
         self.critic_updates = 0
         self.actor_updates = 0
 
@@ -61,11 +63,13 @@ class Algorithm:
         return self.policy_target.sample(obs, mode)
 
     def sample_critic_batch(self, replay: ReplayBuffer) -> SequenceBatch:
+        """Replay batch; with `critic_on_success` (OGPO+) half of it comes from the success buffer once it has data."""
         c = self.cfg.critic
-        batch = replay.sample(c.batch_size, self.policy.horizon, c.discount)
-        if self.cfg.actor.critic_on_success and replay.num_successful:
-            batch = concat_batches(batch, replay.sample(c.batch_size, self.policy.horizon, c.discount, successful_only=True))
-        return batch
+        if not (self.cfg.actor.critic_on_success and replay.num_successful):
+            return replay.sample(c.batch_size, self.policy.horizon, c.discount)
+        half = c.batch_size // 2
+        return concat_batches(replay.sample(c.batch_size - half, self.policy.horizon, c.discount),
+                              replay.sample(half, self.policy.horizon, c.discount, successful_only=True))
 
     def update_critic(self, replay: ReplayBuffer) -> dict[str, float]:
         c = self.cfg.critic

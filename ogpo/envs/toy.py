@@ -1,9 +1,10 @@
 """Two fast toy tasks that isolate what the paper claims, in pure numpy.
 
 toy-bimodal: the paper's one-step value landscape. Actions a in [-1, 1]^2; two equally optimal modes at
-(+-0.6, 0) (reward 1) are joined by a high-value corridor along y = 0 (reward 0.7), and the scripted
-demonstrator is a broad blob over the corridor's middle, so the BC start is weak (a few % success) and
-symmetric between the modes. Success: reward >= 0.8 (within ~0.1 of a mode).
+(+-0.6, 0) (reward 1) are joined by a high-value corridor along y = 0 (reward 0.7). The scripted demonstrator is
+two noisy clusters, each short of one optimum and off the corridor, so the BC start is weak (a few %
+success) and symmetric. Methods that cannot leave the BC support, or that clone a single best sample, end on
+one mode or none; full-policy fine-tuning should sharpen both. Success: reward >= 0.8 (within ~0.1 of a mode).
 
 toy-pointmaze: a point in [-1, 1]^2 starts bottom-left and must reach a goal disc top-left; a wall along
 y = 0 from x = -1 to x = 0.5 forces a detour through the gap on the right. Sparse reward -1 per step until
@@ -21,6 +22,7 @@ from ogpo.envs.registry import Task, episode_seed, register
 MODES = np.array([[-0.6, 0.0], [0.6, 0.0]])
 MODE_WIDTH, CORRIDOR_VALUE, CORRIDOR_WIDTH = 0.15, 0.7, 0.1
 SUCCESS_REWARD = 0.8
+DEMO_OFFSET, DEMO_STD = (0.6, 0.15), (0.12, 0.06)  # demo clusters above the optima, off the corridor
 
 
 def bimodal_reward(actions: np.ndarray) -> np.ndarray:
@@ -47,9 +49,11 @@ class BimodalEnv(gym.Env):
 
 
 def bimodal_expert(num_episodes: int, seed: int) -> DemoSet:
-    """A broad demonstrator over the corridor's middle: weak (a few % success), symmetric between the optima."""
+    """Two noisy clusters, one short of each optimum and above the corridor: weak (a few % success), symmetric."""
     rng = np.random.default_rng(seed)
-    actions = np.clip(rng.normal([0.0, 0.1], [0.35, 0.08], size=(num_episodes, 2)), -1, 1).astype(np.float32)
+    side = rng.choice([-1.0, 1.0], size=num_episodes)
+    centres = np.stack([side * DEMO_OFFSET[0], np.full(num_episodes, DEMO_OFFSET[1])], axis=1)
+    actions = np.clip(centres + rng.normal(0.0, DEMO_STD, size=(num_episodes, 2)), -1, 1).astype(np.float32)
     rewards = bimodal_reward(actions)
     return DemoSet(np.ones((num_episodes, 1)), actions, rewards, np.arange(1, num_episodes + 1),
                    rewards >= SUCCESS_REWARD, source="toy-bimodal scripted demonstrator")
@@ -120,11 +124,11 @@ register(Task(
     demo_source="scripted broad demonstrator above the corridor (weak, symmetric start)", expert=bimodal_expert,
     defaults={preset: {**_TOY_NETS, "policy.horizon": 1, "policy.sigma": 0.3, "pretrain.clip_threshold": 0.0,
                        "pretrain.max_steps": 1500, "pretrain.num_demos": 2000, "train.num_envs": 16,
-                       "train.env_steps": 800, "train.warmup_env_steps": 160, "train.utd": 1.0,
+                       "train.env_steps": 1500, "train.warmup_env_steps": 160, "train.utd": 1.0,
                        "train.eval_every": 500, "train.checkpoint_every": 500, "train.log_every": 100,
                        "critic.discount": 0.0, "actor.num_states": 32, "actor.group_size": 32,
-                       "actor.lr": 1e-3, "actor.lr_warmup": 10, "actor.lr_end": 1e-3, "actor.clip_eps": 0.05,
-                       "actor.tau": 0.1, "critic.batch_size": 128, "actor.bc_batch_size": 64,
+                       "actor.lr": 3e-4, "actor.lr_warmup": 10, "actor.lr_end": 3e-4, "actor.clip_eps": 0.01,
+                       "actor.tau": 0.02, "critic.batch_size": 128, "actor.bc_batch_size": 64,
                        "train.eval_episodes": 256, "train.eval_envs": 64}
               for preset in ("cpu", "paper")},
 ))

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 
@@ -94,5 +95,7 @@ class ConditionalMLP(nn.Module):
 
     def forward(self, x: Tensor, t: Tensor, obs: Tensor) -> Tensor:
         """x [..., X]; t and obs broadcastable to x's leading dims: t [...], obs [..., O]."""
-        hidden = self.x_in(x) + self.obs_in(obs) + self.time_in(sinusoidal_embedding(t, self.time_dim))
+        cond = self.obs_in(obs) + self.time_in(sinusoidal_embedding(t, self.time_dim)) + self.x_in.bias  # small
+        hidden = F.linear(x, self.x_in.weight)
+        hidden += cond  # in place on the one full-size tensor; safe, as linear's backward does not need its output
         return self.trunk(hidden)

@@ -18,9 +18,12 @@ from ogpo.policies import GenerativePolicy
 
 @torch.no_grad()
 def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episodes: int, num_envs: int,
-             seed: int, mode: str = "ode", device: torch.device | str = "cpu") -> dict[str, float]:
-    num_envs = max(1, min(num_envs, episodes))
-    envs = VecEnv(task, num_envs, seed)
+             seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None) -> dict[str, float]:
+    """Pass `envs` (from `make_eval_envs`) to reuse simulators across evaluations; they are reset to the same seeds."""
+    owned = envs is None
+    envs = envs or make_eval_envs(task, episodes, num_envs, seed)
+    num_envs = envs.num_envs
+    envs.episodes_started[:] = 0  # same initial states at every evaluation
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     envs.start(quota)
     generator = torch.Generator(device).manual_seed(seed)
@@ -31,13 +34,18 @@ def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episo
         actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
         actions[running] = normalizer.actions_to_env(chunks)
         records += envs.step_chunk(actions).finished
-    envs.close()
+    if owned:
+        envs.close()
     return {
         "eval/success_rate": float(np.mean([r.success for r in records])),
         "eval/episodes": len(records),
         "eval/return": float(np.mean([r.ret for r in records])),
         "eval/length": float(np.mean([r.length for r in records])),
     }
+
+
+def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int) -> VecEnv:
+    return VecEnv(task, max(1, min(num_envs, episodes)), seed)
 
 
 def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy, Normalizer, dict]:

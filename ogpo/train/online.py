@@ -28,7 +28,7 @@ from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
-from ogpo.train.evaluate import evaluate
+from ogpo.train.evaluate import evaluate, make_eval_envs
 from ogpo.train.rundir import RunDir, plot_success
 from ogpo.utils import seed_everything, task_metadata
 
@@ -111,7 +111,11 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         run = RunDir(run_path, cfg)
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
     if not resume:
-        policy.load_state_dict(init_states["policy"])
+        try:
+            policy.load_state_dict(init_states["policy"])
+        except RuntimeError as err:
+            raise OGPOError(f"the BC checkpoint {init_checkpoint} holds a different network than policy config "
+                            f"{cfg.policy}; fine-tune with the checkpoint's own policy settings ({err})") from err
     algo = make_algorithm(policy, cfg, device)
     rows = t.num_envs + (1 if t.demos_in_buffer else 0)
     replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
@@ -126,13 +130,17 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     elif t.demos_in_buffer:
         if demos is None:
             raise OGPOError("train.demos_in_buffer is set but no demonstrations were given (pass --demos)")
+        demos.check_matches(task.obs_dim, task.act_dim, task.name)
         add_demos(replay, t.num_envs, demos, normalizer, device)
 
     meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
                  "task": task_metadata(task), "acting_policy": "policy_target"}
 
+    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1)
+
     def run_eval() -> dict:
-        result = evaluate(task, algo.policy_target, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device)
+        result = evaluate(task, algo.policy_target, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
+                          device, eval_envs)
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
 
@@ -220,6 +228,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     finally:
         bar.close()
         envs.close()
+        eval_envs.close()
         run.close()
     rows_all = run.rows()
     plot_success([r for r in rows_all if r["phase"] == "online"], run.path / "success_vs_env_steps.png", "env_steps",

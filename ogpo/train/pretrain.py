@@ -15,7 +15,7 @@ from ogpo.envs.registry import get_task
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train.checkpoint import save_checkpoint
-from ogpo.train.evaluate import evaluate
+from ogpo.train.evaluate import evaluate, make_eval_envs
 from ogpo.train.rundir import RunDir, plot_success
 from ogpo.utils import seed_everything, task_metadata
 
@@ -38,6 +38,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
     meta = {"kind": "bc", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(), "task": task_metadata(task),
             "demos": {"source": demos.source, "episodes": demos.num_episodes, "steps": len(demos.observations)},
             "acting_policy": "policy"}
+    eval_envs = make_eval_envs(task, p.eval_episodes, t.eval_envs, t.seed + 1)
     summary = {"bc_steps": 0, "bc_success": None, "clipped": False}
     running_loss = 0.0
     bar = trange(p.max_steps, desc=f"BC {task.name}", disable=not progress, mininterval=2)
@@ -52,7 +53,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
         done = step + 1
         if done % p.eval_every == 0 or done == p.max_steps:
             policy.eval()
-            result = evaluate(task, policy, normalizer, p.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device)
+            result = evaluate(task, policy, normalizer, p.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device, eval_envs)
             policy.train()
             run.log("pretrain", 0, {"bc_step": done, "bc/loss": running_loss / p.eval_every, **result}, step=done)
             running_loss = 0.0
@@ -64,6 +65,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
             if reached:
                 summary["clipped"] = True
                 break
+    eval_envs.close()
     plot_success(run.rows(), run.path / "bc_success_vs_steps.png", "bc_step", f"clip-BC on {task.name}")
     run.close()
     summary["checkpoint"] = str(run.checkpoints / "bc")

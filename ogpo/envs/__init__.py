@@ -1,0 +1,1 @@
+"""Tasks: one module per suite, one registry (registry.py), and the in-process vector env."""

@@ -1,0 +1,223 @@
+"""End-to-end checks of the training pipeline: learning on toy tasks, resume, clip-BC, and bad input."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from ogpo import OGPOError
+from ogpo.algos import NonFiniteLossError
+from ogpo.cli import main
+from ogpo.config import build_config
+from ogpo.envs.registry import get_task
+from ogpo.envs.toy import SUCCESS_REWARD, bimodal_reward
+from ogpo.train.checkpoint import load_checkpoint
+from ogpo.train.evaluate import load_acting_policy
+from ogpo.train.online import finetune
+from ogpo.train.pretrain import pretrain
+
+POINTMAZE_SMALL = {
+    "pretrain.max_steps": 300, "pretrain.eval_every": 150, "pretrain.eval_episodes": 8, "pretrain.clip_threshold": 0.0,
+    "train.env_steps": 1200, "train.warmup_env_steps": 200, "train.checkpoint_every": 400, "train.eval_every": 400,
+    "train.eval_episodes": 8, "train.eval_envs": 4, "train.log_every": 200, "train.num_envs": 4,
+    "policy.hidden_dim": 32, "policy.num_layers": 2, "critic.hidden_dim": 32, "critic.num_layers": 2,
+    "actor.num_states": 8, "actor.group_size": 4, "critic.batch_size": 32, "actor.bc_batch_size": 16,
+}
+
+
+@pytest.fixture(scope="module")
+def pointmaze_bc(tmp_path_factory):
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=POINTMAZE_SMALL)
+    path = tmp_path_factory.mktemp("bc")
+    pretrain(cfg, path, get_task("toy-pointmaze").expert(20, 0), progress=False)
+    return cfg, path
+
+
+def test_ogpo_plus_reaches_both_optimal_modes_on_bimodal(tmp_path):
+    cfg = build_config("cpu", task="toy-bimodal", algo="ogpo+")
+    pretrain(cfg, tmp_path / "bc", get_task("toy-bimodal").expert(cfg.pretrain.num_demos, 0), progress=False)
+    summary = finetune(cfg, tmp_path / "ft", init_checkpoint=tmp_path / "bc", progress=False)
+    values = {}
+    for name in ("bc", "ft"):
+        policy, normalizer, _ = load_acting_policy(tmp_path / name)
+        actions = policy.sample(normalizer.obs(np.ones((4000, 1))), "ode", torch.Generator().manual_seed(0)).numpy()
+        reward = bimodal_reward(actions)
+        values[name] = (reward.mean(), ((actions[:, 0] < 0) & (reward >= SUCCESS_REWARD)).mean(),
+                        ((actions[:, 0] > 0) & (reward >= SUCCESS_REWARD)).mean())
+    bc_value, bc_left, bc_right = values["bc"]
+    value, left, right = values["ft"]
+    assert bc_value < 0.5 and bc_left + bc_right < 0.1  # the weak start
+    assert value > 0.85  # near-optimal (the optimum is 1, the corridor 0.7)
+    assert left > 0.15 and right > 0.15  # mass stays on both optimal modes
+    assert summary["final_success"] > 0.7
+
+
+def test_clip_bc_stops_at_threshold(tmp_path):
+    overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 3000, "pretrain.eval_every": 100,
+                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.3}
+    cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
+    summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    successes = [r["eval/success_rate"] for r in rows]
+    assert summary["clipped"] and successes[-1] >= 0.3
+    assert all(s < 0.3 for s in successes[:-1])  # stopped at the first evaluation that reached it
+    assert summary["bc_steps"] < 3000 and rows[-1]["bc_step"] == summary["bc_steps"]
+    meta, _ = load_checkpoint(tmp_path)
+    assert meta["bc_success"] == successes[-1]
+
+
+def _comparable(rows):
+    return [{k: v for k, v in r.items() if k != "time_s"} for r in rows]
+
+
+def test_resume_equals_uninterrupted_run(tmp_path, pointmaze_bc):
+    cfg, bc = pointmaze_bc
+    full = finetune(cfg, tmp_path / "full", init_checkpoint=bc, progress=False)
+    out = finetune(cfg, tmp_path / "cut", init_checkpoint=bc, progress=False, stop_after_env_steps=500)
+    assert 400 <= out["interrupted_at"] < full["env_steps"]
+    with open(tmp_path / "cut" / "metrics.jsonl", "a") as f:  # a row written after the checkpoint, then a crash
+        f.write(json.dumps({"phase": "online", "env_steps": 10**6}) + "\n")
+    resumed = finetune(None, tmp_path / "cut", resume=True, progress=False)
+    assert resumed["env_steps"] == full["env_steps"]
+    rows_full = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
+    rows_cut = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
+    assert _comparable(rows_cut) == _comparable(rows_full)
+    steps = [r["env_steps"] for r in rows_cut]
+    assert steps == sorted(steps)
+    _, a = load_checkpoint(tmp_path / "full")
+    _, b = load_checkpoint(tmp_path / "cut")
+    for group in ("policy", "policy_target", "critic", "critic_target"):
+        for key in a[group]:
+            assert torch.equal(a[group][key], b[group][key]), f"{group}.{key} differs after resume"
+    assert torch.equal(a["buffer"]["obs"], b["buffer"]["obs"])
+
+
+def test_run_directory_is_self_describing(tmp_path, pointmaze_bc):
+    cfg, bc = pointmaze_bc
+    finetune(cfg, tmp_path, init_checkpoint=bc, progress=False)
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["train"]["task"] == "toy-pointmaze" and config["actor"]["bc_weight"] == 1.0
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert all("env_steps" in r and r["phase"] == "online" for r in rows)
+    evals = [r for r in rows if "eval/success_rate" in r]
+    assert evals[0]["env_steps"] == 0 and all(r["eval/episodes"] == 8 for r in evals)
+    assert any(k.startswith("actor/") for r in rows for k in r) and any(k.startswith("critic/") for r in rows for k in r)
+    assert list(tmp_path.glob("events.out.tfevents.*"))
+    assert (tmp_path / "success_vs_env_steps.png").stat().st_size > 1000
+    latest = tmp_path / "checkpoints" / (tmp_path / "checkpoints" / "latest").read_text()
+    assert {"policy.safetensors", "critic.safetensors", "algo.safetensors", "buffer.safetensors", "meta.json"} <= {
+        p.name for p in latest.iterdir()}
+    meta = json.loads((latest / "meta.json").read_text())
+    assert meta["task"]["obs_dim"] == 4 and len(meta["normalizer"]["obs_mean"]) == 4
+    assert len(list((tmp_path / "checkpoints").glob("[0-9]*"))) <= cfg.train.keep_checkpoints
+
+
+def test_non_finite_loss_stops_with_message_and_keeps_checkpoint(tmp_path, pointmaze_bc, monkeypatch):
+    import ogpo.algos.base as base
+
+    cfg, bc = pointmaze_bc
+    calls = {"n": 0}
+    real_loss = base.critic_loss
+
+    def poisoned(q, target):
+        calls["n"] += 1
+        loss = real_loss(q, target)
+        return loss * float("nan") if calls["n"] > 200 else loss  # after the first checkpoint
+
+    monkeypatch.setattr(base, "critic_loss", poisoned)
+    with pytest.raises(NonFiniteLossError, match="critic loss became nan.*last checkpoint"):
+        finetune(cfg, tmp_path, init_checkpoint=bc, progress=False)
+    meta, states = load_checkpoint(tmp_path)
+    assert meta["loop"]["env_steps"] >= 400
+    assert all(torch.isfinite(v).all() for v in states["policy"].values())
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert len(rows) >= meta["metric_rows"]
+
+
+def test_cube_single_through_every_cli_command(tmp_path, capsys):
+    small = ["--policy.hidden_dim", "32", "--policy.num_layers", "2", "--pretrain.max_steps", "40",
+             "--pretrain.eval_every", "20", "--pretrain.eval_episodes", "2", "--train.eval_envs", "2"]
+    assert main(["tasks"]) == 0 and "cube-single" in capsys.readouterr().out
+    assert main(["algos"]) == 0 and "ogpo+ca" in capsys.readouterr().out
+    demos = tmp_path / "demos.npz"
+    assert main(["demos", "--task", "cube-single", "--episodes", "3", "--out", str(demos)]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["expert_success_rate"] > 0.6
+    assert main(["pretrain", "--task", "cube-single", "--demos", str(demos), "--run-dir", str(tmp_path / "bc"), *small]) == 0
+    capsys.readouterr()
+    finetune_args = ["--critic.hidden_dim", "32", "--critic.num_layers", "2", "--critic.num_critics", "2",
+                     "--actor.num_states", "8", "--actor.group_size", "4", "--critic.batch_size", "32",
+                     "--train.num_envs", "2", "--train.env_steps", "240", "--train.warmup_env_steps", "80",
+                     "--train.eval_every", "200", "--train.eval_episodes", "2", "--train.eval_envs", "2",
+                     "--train.checkpoint_every", "200", "--train.utd", "0.1"]
+    for algo in ("ogpo", "ogpo+ca"):
+        assert main(["finetune", "--algo", algo, "--policy", str(tmp_path / "bc"), "--run-dir", str(tmp_path / algo),
+                     *finetune_args]) == 0
+        out = json.loads(capsys.readouterr().out.splitlines()[-1])
+        assert out["env_steps"] >= 240
+    assert json.loads((tmp_path / "ogpo+ca" / "config.json").read_text())["actor"]["advantage"] == "conservative"
+    assert main(["eval", "--checkpoint", str(tmp_path / "ogpo+ca"), "--episodes", "3", "--envs", "3"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0
+    assert main(["demo", "--run-dir", str(tmp_path / "demo"), "--final-episodes", "2", "--pretrain.num_demos", "3",
+                 *small, *finetune_args]) == 0
+    summary = json.loads(capsys.readouterr().out.split("[4/4]")[1].split("\n", 1)[1])
+    assert {"bc_success", "final_success", "env_steps", "wall_time_s"} <= set(summary)
+    assert (tmp_path / "demo" / "ogpo+" / "success_vs_env_steps.png").exists()
+
+
+def test_bad_inputs_get_clear_messages(tmp_path, capsys):
+    maze = tmp_path / "maze.npz"
+    assert main(["demos", "--task", "toy-pointmaze", "--episodes", "2", "--out", str(maze)]) == 0
+    capsys.readouterr()
+    cases = [
+        (["pretrain", "--task", "cube-single", "--demos", str(maze)], r"observation size 4 and action size 2.*observation size 28 and action size 5"),
+        (["pretrain", "--task", "cube-single", "--demos", str(tmp_path / "missing.npz")], "missing.npz"),
+        (["pretrain", "--task", "nope"], "unknown task 'nope'"),
+        (["finetune", "--algo", "nope", "--policy", str(tmp_path)], "unknown algorithm 'nope'|holds no checkpoint"),
+        (["eval", "--checkpoint", str(tmp_path / "nothing")], "does not exist"),
+    ]
+    corrupt = tmp_path / "corrupt.npz"
+    corrupt.write_bytes(b"not a zip file")
+    cases.append((["pretrain", "--task", "cube-single", "--demos", str(corrupt)], "corrupt"))
+    import re
+
+    for argv, pattern in cases:
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert re.search(pattern, err, re.S), (argv, err)
+
+
+def test_unknown_algorithm_with_valid_policy(tmp_path, pointmaze_bc, capsys):
+    _, bc = pointmaze_bc
+    assert main(["finetune", "--algo", "nope", "--policy", str(bc)]) == 2
+    assert "unknown algorithm 'nope'" in capsys.readouterr().err
+
+
+def test_build_config_layers_and_rejects_unknown_keys():
+    cfg = build_config("paper", task="cube-single", algo="ogpo+ca", overrides={"critic.lr": "1e-3"})
+    assert cfg.critic.lr == 1e-3 and cfg.actor.advantage == "conservative" and cfg.critic.num_critics == 10
+    assert build_config("cpu", task="cube-single").critic.hidden_dim == 256
+    with pytest.raises(OGPOError, match="unknown config key"):
+        build_config("cpu", overrides={"critic.nope": 1})
+    with pytest.raises(OGPOError, match="choose one of"):
+        build_config("cpu", overrides={"critic.target_aggregation": "max"})
+
+
+def test_demos_enter_the_replay_buffer_only_when_asked(tmp_path, pointmaze_bc):
+    cfg, bc = pointmaze_bc
+    demos = get_task("toy-pointmaze").expert(5, 0)
+    short = {"train.env_steps": 100, "train.warmup_env_steps": 100, "train.eval_every": 1000}
+    plain = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides={**POINTMAZE_SMALL, **short})
+    finetune(plain, tmp_path / "plain", init_checkpoint=bc, progress=False)
+    _, states = load_checkpoint(tmp_path / "plain")
+    assert len(states["buffer"]["count"]) == plain.train.num_envs  # one row per env, no demonstration row
+    with_demos = build_config("cpu", task="toy-pointmaze", algo="ogpo+",
+                              overrides={**POINTMAZE_SMALL, **short, "train.demos_in_buffer": True})
+    finetune(with_demos, tmp_path / "demos", init_checkpoint=bc, demos=demos, progress=False)
+    _, states = load_checkpoint(tmp_path / "demos")
+    count = states["buffer"]["count"]
+    assert len(count) == with_demos.train.num_envs + 1 and int(count[-1]) == len(demos.observations)
+    demo_success_steps = int(states["buffer"]["success"][-1].sum())
+    starts, ends = demos.episode_starts, demos.episode_ends
+    assert demo_success_steps == int(sum(e - s for s, e, ok in zip(starts, ends, demos.success) if ok))
