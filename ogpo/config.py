@@ -191,15 +191,15 @@ SECTIONS = ("train", "policy", "critic", "actor", "pretrain")
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     "cpu": {
-        "train.num_envs": 8, "train.env_steps": 40_000, "train.warmup_env_steps": 2_000, "train.utd": 0.125,
+        "train.num_envs": 8, "train.env_steps": 40_000, "train.warmup_env_steps": 2_000, "train.utd": 0.25,
         "train.actor_update_every": 1, "train.buffer_capacity": 200_000, "train.eval_every": 5_000,
-        "train.eval_episodes": 50, "train.eval_envs": 10, "train.checkpoint_every": 10_000, "train.log_every": 500,
-        "policy.hidden_dim": 256, "policy.num_layers": 3, "policy.denoising_steps": 10,
+        "train.eval_episodes": 25, "train.eval_envs": 10, "train.checkpoint_every": 10_000, "train.log_every": 500,
+        "policy.hidden_dim": 256, "policy.num_layers": 3, "policy.denoising_steps": 5,
         "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 5,
         "actor.num_states": 64, "actor.group_size": 8, "actor.lr": 1e-4, "actor.lr_warmup": 200,
         "actor.lr_decay": 10_000, "actor.lr_end": 3e-5, "actor.tau": 0.02, "actor.bc_batch_size": 128,
         "critic.batch_size": 256, "critic.tau": 0.05,
-        "pretrain.max_steps": 20_000, "pretrain.eval_every": 500, "pretrain.eval_episodes": 50,
+        "pretrain.max_steps": 20_000, "pretrain.lr": 1e-4, "pretrain.eval_every": 250, "pretrain.eval_episodes": 50,
         "pretrain.num_demos": 100,
     },
 }

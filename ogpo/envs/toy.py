@@ -115,13 +115,14 @@ def pointmaze_expert(num_episodes: int, seed: int, noise: float = 0.5, max_steps
 
 
 # Toy tasks train small networks in seconds; these overrides apply on top of either preset.
-_TOY_NETS = {"policy.hidden_dim": 128, "policy.num_layers": 3, "critic.hidden_dim": 128, "critic.num_layers": 2,
-             "critic.num_critics": 4, "train.eval_envs": 16, "train.eval_episodes": 64}
+_TOY_NETS = {"policy.hidden_dim": 128, "policy.num_layers": 3, "policy.denoising_steps": 10, "pretrain.lr": 3e-4,
+             "critic.hidden_dim": 128, "critic.num_layers": 2, "critic.num_critics": 4, "train.eval_envs": 16,
+             "train.eval_episodes": 64}
 
 register(Task(
     name="toy-bimodal", suite="toy", obs_dim=1, act_dim=2, max_episode_steps=1, make_env=BimodalEnv,
     reward="one step, r(a) in [0, 1]: 1 at two modes, 0.7 along the corridor joining them",
-    demo_source="scripted broad demonstrator above the corridor (weak, symmetric start)", expert=bimodal_expert,
+    demo_source="scripted demonstrator: two noisy clusters above the optima (weak, symmetric start)", expert=bimodal_expert,
     defaults={preset: {**_TOY_NETS, "policy.horizon": 1, "policy.sigma": 0.3, "pretrain.clip_threshold": 0.0,
                        "pretrain.max_steps": 1500, "pretrain.num_demos": 2000, "train.num_envs": 16,
                        "train.env_steps": 1500, "train.warmup_env_steps": 160, "train.utd": 1.0,

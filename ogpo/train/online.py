@@ -19,7 +19,7 @@ import torch
 from tqdm import tqdm
 
 from ogpo import OGPOError
-from ogpo.algos import make_algorithm
+from ogpo.algos import NonFiniteLossError, make_algorithm
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
@@ -220,11 +220,16 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 envs.drain()
                 draining = True
         if not state.complete:
-            if state.last_eval_steps != state.env_steps:
+            if state.last_eval_steps < t.env_steps:  # unless the cadence already evaluated past the budget
                 run_eval()
             log_train()
             state.complete = True
             checkpoint()
+    except NonFiniteLossError as err:
+        latest = run.checkpoints / "latest"
+        where = f"last checkpoint: {run.checkpoints / latest.read_text()}" if latest.exists() else "no checkpoint yet"
+        raise NonFiniteLossError(f"{err} (at env step {state.env_steps}; {where}; resume with "
+                                 f"`ogpo finetune --resume {run.path}`)") from err
     finally:
         bar.close()
         envs.close()
