@@ -75,7 +75,21 @@ def _quiet_ogbench() -> Iterator[None]:
         yield
 
 
-class _CubePilot:
+class _SingleOraclePilot:
+    """A pilot that steers one oracle: subclasses build `_oracle`, read the task goal in `_load_goal` and name
+    the oracle's current target in `_steer`."""
+
+    def reset(self, obs: np.ndarray, info: dict, seed: int) -> None:
+        self._load_goal()
+        self._target = None
+        with _seeded_global_numpy(seed):
+            self._oracle.reset(obs, self._steer(info))
+
+    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
+        return self._oracle.select_action(obs, self._steer(info))
+
+
+class _CubePilot(_SingleOraclePilot):
     """Moves the cubes one at a time with `CubeMarkovOracle`, lowest goal first so stacks build bottom-up."""
 
     def __init__(self, env: gymnasium.Env):
@@ -86,14 +100,8 @@ class _CubePilot:
         self._goals = np.zeros((0, 3))
         self._target: int | None = None
 
-    def reset(self, obs: np.ndarray, info: dict, seed: int) -> None:
+    def _load_goal(self) -> None:
         self._goals = np.asarray(self._env.unwrapped.cur_task_info["goal_xyzs"], dtype=np.float64)
-        self._target = None
-        with _seeded_global_numpy(seed):
-            self._oracle.reset(obs, self._steer(info))
-
-    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
-        return self._oracle.select_action(obs, self._steer(info))
 
     def _steer(self, info: dict) -> dict:
         """Pick the cube to move (the current one until it is placed and released), then fill in its target."""
@@ -115,7 +123,7 @@ class _CubePilot:
         }
 
 
-class _PuzzlePilot:
+class _PuzzlePilot(_SingleOraclePilot):
     """Solves the lights-out puzzle and presses its buttons one at a time with `ButtonMarkovOracle`.
 
     Pressing a button toggles it and its four neighbours, so the presses needed are a linear system over GF(2);
@@ -146,14 +154,8 @@ class _PuzzlePilot:
         self._target: int | None = None
         self._target_state = 0
 
-    def reset(self, obs: np.ndarray, info: dict, seed: int) -> None:
+    def _load_goal(self) -> None:
         self._goal = np.asarray(self._env.unwrapped.cur_task_info["goal_button_states"], dtype=np.int64)
-        self._target = None
-        with _seeded_global_numpy(seed):
-            self._oracle.reset(obs, self._steer(info))
-
-    def act(self, obs: np.ndarray, info: dict) -> np.ndarray:
-        return self._oracle.select_action(obs, self._steer(info))
 
     def _steer(self, info: dict) -> dict:
         """Pick the button to press (the current one until pressed and the arm is clear), then fill in its target."""
