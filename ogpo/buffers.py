@@ -111,6 +111,11 @@ class ReplayBuffer:
         time = self.count[row] - stored[row] + offset
         return row, time
 
+    def sample_obs(self, batch_size: int) -> Tensor:
+        """Observations [B, O] of uniformly drawn stored steps (the actor's replay states)."""
+        row, start = self._sample_starts(batch_size, successful_only=False)
+        return self.obs[row, start % self.row_capacity]
+
     def sample(self, batch_size: int, horizon: int, gamma: float, successful_only: bool = False) -> SequenceBatch:
         row, start = self._sample_starts(batch_size, successful_only)
         steps = torch.arange(horizon, device=self.device)

@@ -325,3 +325,13 @@ def test_loading_a_ring_into_another_capacity_is_rejected():
     restored = ReplayBuffer(num_rows=1, capacity=16, obs_dim=1, act_dim=2)
     with pytest.raises(OGPOError, match="rows of 8 steps.*rows of 16"):
         restored.load_state_dict(buffer.state_dict())
+
+
+def test_sample_obs_draws_only_stored_steps_after_wrapping():
+    buffer = ReplayBuffer(num_rows=2, capacity=16, obs_dim=1, act_dim=2)
+    rec = Recorder(buffer)
+    rec.episode(0, 11, "terminated")  # row 0 wraps its 8-slot ring: times 3..10 remain
+    rec.episode(1, 5, None)
+    torch.manual_seed(0)
+    drawn = set(buffer.sample_obs(2000)[:, 0].tolist())
+    assert drawn == {rec.code(0, t) for t in range(3, 11)} | {rec.code(1, t) for t in range(5)}

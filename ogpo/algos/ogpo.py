@@ -85,7 +85,7 @@ class OGPO(Algorithm):
 
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
         a = self.cfg.actor
-        obs = replay.sample(a.num_states, self.policy.horizon, self.cfg.critic.discount).obs
+        obs = replay.sample_obs(a.num_states)
         loss, stats = self.extraction_loss(obs)
         stats["actor/extraction_loss"] = loss.detach()
         if a.bc_weight > 0:

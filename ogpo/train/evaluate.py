@@ -10,10 +10,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ogpo.envs.registry import Task
+from ogpo import OGPOError
+from ogpo.config import RunConfig
+from ogpo.envs.registry import Task, get_task
 from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
-from ogpo.policies import GenerativePolicy
+from ogpo.policies import GenerativePolicy, make_policy
+from ogpo.train.checkpoint import load_checkpoint
 
 
 @torch.no_grad()
@@ -51,12 +54,6 @@ def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int) -> VecEn
 def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy, Normalizer, dict]:
     """Rebuild the policy that acts (EMA target after fine-tuning, the BC net after pretraining) from any
     checkpoint, with its normaliser and metadata; no extra flags needed."""
-    from ogpo import OGPOError
-    from ogpo.config import RunConfig
-    from ogpo.envs.registry import get_task
-    from ogpo.policies import make_policy
-    from ogpo.train.checkpoint import load_checkpoint
-
     meta, _ = load_checkpoint(path, groups=())
     acting = meta.get("acting_policy", "policy")
     _, states = load_checkpoint(path, groups=(acting,))
