@@ -61,6 +61,10 @@ class VecEnv:
                 self._reset(i)
         return self.obs
 
+    def rewind(self) -> None:
+        """Replay the same reset seeds from each env's first episode on (evaluations reuse their initial states)."""
+        self.episodes_started[:] = 0
+
     def drain(self) -> None:
         """Let running episodes finish but start no new ones (used before checkpoints)."""
         self.budget[:] = 0

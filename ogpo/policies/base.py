@@ -43,8 +43,9 @@ class GenerativePolicy(nn.Module):
         """Generative (behaviour-cloning) loss on obs [B, O], actions [B, D]; a scalar."""
         raise NotImplementedError
 
-    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None) -> Chain:
-        """Roll `group_size` chains per observation without autograd."""
+    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
+                     with_log_prob: bool = True) -> Chain:
+        """Roll `group_size` chains per observation without autograd (log_prob stays 0 without `with_log_prob`)."""
         raise NotImplementedError
 
     def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
@@ -54,7 +55,7 @@ class GenerativePolicy(nn.Module):
     @torch.no_grad()
     def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
         """One action chunk per observation: [B, D] in [-1, 1]."""
-        return self.sample_chain(obs, 1, mode, generator).actions[:, 0]
+        return self.sample_chain(obs, 1, mode, generator, with_log_prob=False).actions[:, 0]
 
 
 def gaussian_log_prob(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:

@@ -61,7 +61,8 @@ class FlowPolicy(GenerativePolicy):
         return log_prob / (self.num_steps * self.chunk_dim) if self.cfg.normalize_log_prob else log_prob
 
     @torch.no_grad()
-    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None) -> Chain:
+    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
+                     with_log_prob: bool = True) -> Chain:
         if mode not in ("sde", "ode"):
             raise ValueError(f"sampling mode must be 'sde' or 'ode', got {mode!r}")
         batch = obs.shape[0]
@@ -80,7 +81,8 @@ class FlowPolicy(GenerativePolicy):
                 noise = noise.clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
             std = self.step_std[k]
             latents[:, :, k + 1] = mean + std * noise
-            log_prob += gaussian_log_prob(latents[:, :, k + 1], mean, std).sum(-1)
+            if with_log_prob:
+                log_prob += gaussian_log_prob(latents[:, :, k + 1], mean, std).sum(-1)
         return Chain(latents, self._normalise(log_prob))
 
     def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:

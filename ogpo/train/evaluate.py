@@ -26,7 +26,7 @@ def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episo
     owned = envs is None
     envs = envs or make_eval_envs(task, episodes, num_envs, seed)
     num_envs = envs.num_envs
-    envs.episodes_started[:] = 0  # same initial states at every evaluation
+    envs.rewind()
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     envs.start(quota)
     generator = torch.Generator(device).manual_seed(seed)
