@@ -351,3 +351,49 @@ def test_warmup_cosine_schedule():
     assert all(b <= a + 1e-15 for a, b in zip(lr[warmup:], lr[warmup + 1:]))  # non-increasing after warm-up
     assert lr[warmup + decay] == pytest.approx(end)
     assert all(v == pytest.approx(end) for v in lr[warmup + decay:])
+
+
+def test_best_of_n_clones_each_states_top_scored_chain(monkeypatch):
+    algo = tiny_algo(**{"actor.extraction": "best_of_n"})
+    replay = filled_replay()
+    obs = replay.sample_obs(4)
+    captured = {}
+    real_sample_chain = type(algo.policy_target).sample_chain
+
+    def capture_chain(self, *args, **kwargs):
+        captured["chain"] = real_sample_chain(self, *args, **kwargs)
+        return captured["chain"]
+
+    monkeypatch.setattr(type(algo.policy_target), "sample_chain", capture_chain)
+    cloned = {}
+    monkeypatch.setattr(algo.policy, "bc_loss", lambda o, a: cloned.setdefault("actions", a).sum() * 0)
+    algo.extraction_loss(obs)
+    actions = captured["chain"].actions  # [B, G, D]
+    scores = algo.score_chains(obs, actions).mean(0)  # [B, G], mean aggregation
+    expected = actions[torch.arange(4), scores.argmax(-1)]
+    assert torch.equal(cloned["actions"], expected)
+
+
+def test_critic_on_success_draws_half_the_batch_from_successful_episodes():
+    replay = ReplayBuffer(num_rows=1, capacity=64, obs_dim=1, act_dim=2)
+    for t in range(20):  # episode 0 (t < 10) fails, episode 1 succeeds; obs encodes t
+        end = t in (9, 19)
+        replay.add(torch.tensor([0]), torch.tensor([[float(t)]]), torch.zeros(1, 2), -torch.ones(1),
+                   torch.tensor([end and t == 19]), torch.tensor([end and t == 9]), torch.tensor([[t + 1.0]]),
+                   torch.tensor([t == 19]))
+    on = tiny_algo(**{"actor.critic_on_success": True, "critic.batch_size": 64})
+    off = tiny_algo(**{"actor.critic_on_success": False, "critic.batch_size": 64})
+    torch.manual_seed(0)
+    batch_on = on.sample_critic_batch(replay).obs[:, 0]
+    batch_off = off.sample_critic_batch(replay).obs[:, 0]
+    assert len(batch_on) == len(batch_off) == 64
+    assert (batch_on[32:] >= 10).all()  # the success half comes only from episode 1
+    assert (batch_off < 10).any() and (batch_on[:32] < 10).any()
+
+
+def test_actor_update_every_sets_the_actor_to_critic_update_ratio():
+    algo = tiny_algo(**{"train.actor_update_every": 3})
+    replay = filled_replay()
+    for _ in range(9):
+        algo.update(replay)
+    assert (algo.critic_updates, algo.actor_updates) == (9, 3)

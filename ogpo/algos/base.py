@@ -105,7 +105,9 @@ class Algorithm:
     def update_actor(self, replay: ReplayBuffer) -> dict[str, float]:
         raise NotImplementedError
 
-    def update(self, replay: ReplayBuffer, with_actor: bool = True) -> dict[str, Tensor]:
+    def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:
+        """One critic update, and an actor update on every `train.actor_update_every`-th call."""
+        with_actor = self.critic_updates % self.cfg.train.actor_update_every == 0
         metrics = self.update_critic(replay)
         if with_actor:
             metrics.update(self.update_actor(replay))

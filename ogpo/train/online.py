@@ -205,7 +205,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 state.update_credit += steps * t.utd
                 while state.update_credit >= 1:
                     state.update_credit -= 1
-                    metrics = algo.update(replay, with_actor=algo.critic_updates % t.actor_update_every == 0)
+                    metrics = algo.update(replay)
                     for k, v in metrics.items():
                         sums[k] = sums[k] + v
                     num_updates += 1
