@@ -5,6 +5,8 @@ BIN := $(VENV)/bin
 # The CPU wheel of torch is pinned first so no dependency pulls a CUDA build on CPU machines;
 # set TORCH_SPEC= (empty) to keep a torch you installed yourself.
 TORCH_SPEC ?= torch==2.13.0
+# robosuite without its mink pin (numpy<2); pyproject.toml lists the dependencies it needs.
+ROBOSUITE_SPEC ?= robosuite==1.5.2
 
 .PHONY: install demo test bench clean
 
@@ -15,6 +17,7 @@ $(BIN)/python:
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	@if [ -n "$(TORCH_SPEC)" ]; then $(BIN)/pip install -q "$(TORCH_SPEC)"; fi
 	$(BIN)/pip install -q -e ".[test]"
+	$(BIN)/pip install -q --no-deps $(ROBOSUITE_SPEC)
 	touch $@
 
 install: $(VENV)/.installed

@@ -37,10 +37,13 @@ def _overrides(args: argparse.Namespace) -> dict:
 def cmd_tasks(args) -> None:
     from ogpo.envs.registry import all_tasks
 
-    print(f"{'task':<16}{'suite':<10}{'obs':>5}{'act':>5}{'steps':>7}  reward | demonstrations")
+    print(f"{'task':<18}{'suite':<11}{'obs':>5}{'act':>5}{'limit':>7}  reward / demonstrations / public data sets")
     for task in all_tasks():
-        print(f"{task.name:<16}{task.suite:<10}{task.obs_dim:>5}{task.act_dim:>5}{task.max_episode_steps:>7}  "
-              f"{task.reward} | {task.demo_source}")
+        print(f"{task.name:<18}{task.suite:<11}{task.obs_dim:>5}{task.act_dim:>5}{task.max_episode_steps:>7}  "
+              f"{task.reward}")
+        print(f"{'':<46}demos: {task.demo_source}")
+        if task.datasets:
+            print(f"{'':<46}data sets (under a root passed to --demos): {', '.join(task.datasets)}")
 
 
 def cmd_algos(args) -> None:
@@ -51,6 +54,8 @@ def cmd_algos(args) -> None:
 
 
 def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None):
+    """Roll the task's scripted expert; with `out` (a file, or a directory for the task's `demo_file`) save them
+    in the suite's own format."""
     from ogpo.envs.registry import get_task
 
     task = get_task(task_name)
@@ -58,26 +63,30 @@ def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None):
         raise OGPOError(f"task {task_name!r} has no local scripted expert; pass a demonstration file with --demos")
     demos = task.expert(episodes, seed)
     if out is not None:
-        from ogpo.data.ogbench_npz import write_ogbench_npz
+        from ogpo.data import write_demos
 
-        out.parent.mkdir(parents=True, exist_ok=True)
-        write_ogbench_npz(out, demos)
+        write_demos(out / task.demo_file if out.is_dir() or not out.suffix else out, demos)
     return demos
 
 
 def cmd_demos(args) -> None:
     start = time.time()
-    demos = generate_demos(args.task, args.episodes, args.seed, Path(args.out))
-    print(json.dumps({"out": args.out, "episodes": demos.num_episodes, "steps": len(demos.observations),
+    from ogpo.envs.registry import get_task
+
+    out = Path(args.out or get_task(args.task).demo_file)
+    demos = generate_demos(args.task, args.episodes, args.seed, out)
+    print(json.dumps({"out": str(out), "episodes": demos.num_episodes, "steps": len(demos.observations),
                       "expert_success_rate": float(demos.success.mean()), "seconds": round(time.time() - start, 1)}))
 
 
-def _load_or_generate(cfg, demos_path: str | None, run_dir: Path):
+def _load_or_generate(cfg, demos_path: str | None, demo_filter: str | None, run_dir: Path):
     from ogpo.data import read_demos
+    from ogpo.envs.registry import get_task
 
     if demos_path:
-        return read_demos(demos_path)
-    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, run_dir / "demos.npz")
+        return read_demos(demos_path, get_task(cfg.train.task), demo_filter)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, run_dir)
 
 
 def cmd_pretrain(args) -> dict:
@@ -86,7 +95,7 @@ def cmd_pretrain(args) -> dict:
 
     cfg = build_config(args.preset, overrides=_overrides(args))
     run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-bc-{time.strftime('%Y%m%d-%H%M%S')}")
-    demos = _load_or_generate(cfg, args.demos, run_dir)
+    demos = _load_or_generate(cfg, args.demos, args.filter, run_dir)
     summary = pretrain(cfg, run_dir, demos)
     print(json.dumps({"run_dir": str(run_dir), **summary}))
     return summary
@@ -119,8 +128,10 @@ def cmd_finetune(args) -> dict:
     demos = None
     if cfg.train.demos_in_buffer:
         from ogpo.data import read_demos
+        from ogpo.envs.registry import get_task
 
-        demos = read_demos(args.demos or Path(args.policy) / "demos.npz")
+        task = get_task(cfg.train.task)
+        demos = read_demos(args.demos or Path(args.policy) / task.demo_file, task, args.filter)
     summary = finetune(cfg, run_dir, init_checkpoint=args.policy, demos=demos)
     print(json.dumps({"run_dir": str(run_dir), **summary}))
     return summary
@@ -129,11 +140,11 @@ def cmd_finetune(args) -> dict:
 def cmd_eval(args) -> dict:
     import torch
 
-    from ogpo.envs.registry import get_task
+    from ogpo.envs.registry import task_from_metadata
     from ogpo.train.evaluate import evaluate, load_acting_policy
 
     policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device)
-    task = get_task(meta["task"]["name"])
+    task = task_from_metadata(meta["task"])
     if args.threads:
         torch.set_num_threads(args.threads)
     result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device)
@@ -147,7 +158,7 @@ def cmd_eval(args) -> dict:
 def cmd_demo(args) -> dict:
     """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
     from ogpo.config import build_config
-    from ogpo.envs.registry import get_task
+    from ogpo.envs.registry import get_task, task_from_metadata
     from ogpo.train.evaluate import evaluate, load_acting_policy
     from ogpo.train.online import finetune
     from ogpo.train.pretrain import pretrain
@@ -157,7 +168,8 @@ def cmd_demo(args) -> dict:
     overrides = _overrides(args)
     cfg = build_config(args.preset, task=args.task, algo="ogpo+", overrides=overrides)
     print(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
-    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc" / "demos.npz")
+    (root / "bc").mkdir(parents=True, exist_ok=True)
+    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc")
     print(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
     print(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
     bc = pretrain(cfg, root / "bc", demos)
@@ -166,7 +178,7 @@ def cmd_demo(args) -> dict:
     ft = finetune(cfg, root / "ogpo+", init_checkpoint=root / "bc")
     print(f"[4/4] final evaluation ({args.final_episodes} episodes)")
     policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
-    task = get_task(cfg.train.task)
+    task = task_from_metadata(meta["task"])
     final = evaluate(task, policy, normalizer, args.final_episodes, cfg.train.eval_envs, cfg.train.seed + FINAL_EVAL_SEED_OFFSET,
                      cfg.train.eval_mode, cfg.train.device)
     summary = {"task": task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
@@ -183,16 +195,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("tasks", help="list registered tasks").set_defaults(func=cmd_tasks)
     sub.add_parser("algos", help="list fine-tuning methods").set_defaults(func=cmd_algos)
 
-    p = sub.add_parser("demos", help="generate scripted-expert demonstrations into a file (OGBench npz layout)")
+    p = sub.add_parser("demos", help="generate scripted-expert demonstrations, written in the suite's own format")
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, help="output .npz path")
+    p.add_argument("--out", help="output file (.npz OGBench, .hdf5 robomimic, .zarr diffusion_policy); default: "
+                   "the task's demo_file in the current directory")
     p.set_defaults(func=cmd_demos)
 
     p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow policy")
     p.add_argument("--task")
-    p.add_argument("--demos", help="demonstration file; default: generate with the task's scripted expert")
+    p.add_argument("--demos", help="demonstration file, data-set dir or data-set root (see `ogpo tasks`); default: "
+                   "generate with the task's scripted expert")
+    p.add_argument("--filter", help="robomimic mask/<filter> split to train on, e.g. train")
     p.add_argument("--run-dir")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
@@ -204,6 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policy", help="BC run directory or checkpoint")
     p.add_argument("--resume", help="run directory to continue from its latest checkpoint")
     p.add_argument("--demos", help="demonstrations for train.demos_in_buffer")
+    p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
     p.add_argument("--run-dir")
     p.add_argument("--task")
     p.add_argument("--seed", type=int)

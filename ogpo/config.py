@@ -151,6 +151,8 @@ class TrainConfig:
     """Episodes per evaluation."""
     eval_envs: int = 32
     """Parallel environments used by evaluation."""
+    env_workers: int = -1
+    """Worker processes stepping the envs: -1 auto (one per core for slow simulators such as robosuite), 0 none."""
     eval_mode: str = "ode"
     """Sampling used by evaluation: ode or sde."""
     checkpoint_every: int = 50_000

@@ -68,7 +68,7 @@ def test_clip_bc_stops_at_threshold(tmp_path):
 
 
 def _comparable(rows):
-    return [{k: v for k, v in r.items() if k != "time_s"} for r in rows]
+    return [{k: v for k, v in r.items() if k != "time_s" and not k.startswith("time/")} for r in rows]
 
 
 def test_resume_equals_uninterrupted_run(tmp_path, pointmaze_bc):

@@ -24,6 +24,10 @@ class DemoSet:
     episode_ends: np.ndarray
     success: np.ndarray
     source: str = ""
+    env_meta: dict | None = None
+    """Environment metadata the file carries (robomimic `env_args`), used to rebuild the exact environment."""
+    sim_states: np.ndarray | None = None
+    """[N, S] simulator states of every step where the source has them (robomimic `states`), for replay."""
 
     def __post_init__(self) -> None:
         self.observations = np.asarray(self.observations, dtype=np.float32)
@@ -97,5 +101,6 @@ class DemoSet:
         lengths = (ends - starts)[keep]
         return DemoSet(
             self.observations[steps], self.actions[steps], self.rewards[steps], np.cumsum(lengths),
-            self.success[keep], self.source,
+            self.success[keep], self.source, self.env_meta,
+            None if self.sim_states is None else self.sim_states[steps],
         )

@@ -12,7 +12,7 @@ import torch
 
 from ogpo import OGPOError
 from ogpo.config import RunConfig
-from ogpo.envs.registry import Task, get_task
+from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import GenerativePolicy, make_policy
@@ -47,8 +47,8 @@ def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episo
     }
 
 
-def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int) -> VecEnv:
-    return VecEnv(task, max(1, min(num_envs, episodes)), seed)
+def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers: int = -1) -> VecEnv:
+    return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers)
 
 
 def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy, Normalizer, dict]:
@@ -58,7 +58,7 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
     acting = meta.get("acting_policy", "policy")
     _, states = load_checkpoint(path, groups=(acting,))
     cfg = RunConfig.from_dict(meta["config"])
-    task = get_task(meta["task"]["name"])
+    task = task_from_metadata(meta["task"])
     if (task.obs_dim, task.act_dim) != (meta["task"]["obs_dim"], meta["task"]["act_dim"]):
         raise OGPOError(f"checkpoint {path} was saved for {meta['task']['name']} with observation/action sizes "
                         f"{meta['task']['obs_dim']}/{meta['task']['act_dim']}, the registered task now has "

@@ -10,6 +10,7 @@ resumed run continues exactly as an uninterrupted one (same env seeds, RNG, buff
 from __future__ import annotations
 
 import random
+import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ from ogpo.algos import NonFiniteLossError, make_algorithm
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import get_task
+from ogpo.envs.registry import task_from_metadata
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
@@ -96,17 +97,18 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         cfg = run.cfg  # a resumed run always continues under its own resolved config
         run.truncate_rows(meta["metric_rows"])
         normalizer = Normalizer.from_dict(meta["normalizer"])
+        task = task_from_metadata(meta["task"])
     t = cfg.train
-    task = get_task(t.task)
     device = torch.device(t.device)
     seed_everything(t.seed, t.threads)
     if not resume:
         if init_checkpoint is None:
             raise OGPOError("fine-tuning needs a BC checkpoint: pass --policy RUN_DIR (from `ogpo pretrain`) or --resume")
         init_meta, init_states = load_checkpoint(init_checkpoint, groups=("policy",))
-        if init_meta["task"]["name"] != task.name:
+        if init_meta["task"]["name"] != t.task:
             raise OGPOError(f"the BC checkpoint {init_checkpoint} was trained on {init_meta['task']['name']!r}, "
-                            f"not {task.name!r}; pass --task {init_meta['task']['name']} or a matching checkpoint")
+                            f"not {t.task!r}; pass --task {init_meta['task']['name']} or a matching checkpoint")
+        task = task_from_metadata(init_meta["task"])  # the BC data's environment (robomimic env_args) if recorded
         normalizer = Normalizer.from_dict(init_meta["normalizer"])
         run = RunDir(run_path, cfg)
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
@@ -119,7 +121,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     algo = make_algorithm(policy, cfg, device)
     rows = t.num_envs + (1 if t.demos_in_buffer else 0)
     replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
-    envs = VecEnv(task, t.num_envs, t.seed)
+    envs = VecEnv(task, t.num_envs, t.seed, t.env_workers)
     state = LoopState(next_eval=0, next_checkpoint=t.checkpoint_every, next_log=t.log_every)
     if resume:
         algo.load_state_dict({**states["algo"], **{k: states[k] for k in algo.modules()}})
@@ -136,7 +138,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
                  "task": task_metadata(task), "acting_policy": "policy_target"}
 
-    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1)
+    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
 
     def run_eval() -> dict:
         result = evaluate(task, algo.policy_target, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
@@ -156,11 +158,18 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
 
     sums: dict[str, torch.Tensor] = defaultdict(float)
     num_updates = 0
+    # Where the wall time of a log window goes (simulator, learner updates), for speed diagnosis.
+    timing = {"start": time.perf_counter(), "steps": 0, "sim": 0.0, "update": 0.0}
 
     def log_train() -> None:
         nonlocal sums, num_updates
         w = state.window
         values = {k: v / num_updates for k, v in sums.items()} if num_updates else {}
+        wall = time.perf_counter() - timing["start"]
+        if timing["steps"] and wall > 0:
+            values.update({"time/env_steps_per_s": timing["steps"] / wall, "time/sim_fraction": timing["sim"] / wall,
+                           "time/update_fraction": timing["update"] / wall})
+        timing.update(start=time.perf_counter(), steps=0, sim=0.0, update=0.0)
         if w["episodes"]:
             values.update({"train/success_rate": w["successes"] / w["episodes"], "train/return": w["return"] / w["episodes"]})
         values.update({"train/episodes": state.episodes, "train/updates": algo.critic_updates,
@@ -191,9 +200,12 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 continue
             with torch.no_grad():
                 chunks = algo.act(normalizer.obs(obs_running, device), "sde")
+            tick = time.perf_counter()
             chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
+            timing["sim"] += time.perf_counter() - tick
             add_chunk(replay, chunk, normalizer, device)
             steps = chunk.num_steps
+            timing["steps"] += steps
             state.env_steps += steps
             bar.update(steps)
             for record in chunk.finished:
@@ -203,12 +215,14 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 state.window["return"] += record.ret
             if state.env_steps >= t.warmup_env_steps:
                 state.update_credit += steps * t.utd
+                tick = time.perf_counter()
                 while state.update_credit >= 1:
                     state.update_credit -= 1
                     metrics = algo.update(replay)
                     for k, v in metrics.items():
                         sums[k] = sums[k] + v
                     num_updates += 1
+                timing["update"] += time.perf_counter() - tick
             if state.env_steps >= state.next_log:
                 log_train()
                 state.next_log += t.log_every

@@ -23,7 +23,7 @@ from ogpo.utils import seed_everything, task_metadata
 def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: bool = True) -> dict:
     """Returns a summary with the checkpoint path, BC steps and the last evaluated success."""
     p, t = cfg.pretrain, cfg.train
-    task = get_task(t.task)
+    task = get_task(t.task).in_env(demos.env_meta)
     demos.check_matches(task.obs_dim, task.act_dim, task.name)
     seed_everything(t.seed, t.threads)
     device = torch.device(t.device)
@@ -38,7 +38,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
     meta = {"kind": "bc", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(), "task": task_metadata(task),
             "demos": {"source": demos.source, "episodes": demos.num_episodes, "steps": len(demos.observations)},
             "acting_policy": "policy"}
-    eval_envs = make_eval_envs(task, p.eval_episodes, t.eval_envs, t.seed + 1)
+    eval_envs = make_eval_envs(task, p.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
     summary = {"bc_steps": 0, "bc_success": None, "clipped": False}
     running_loss = 0.0
     bar = trange(p.max_steps, desc=f"BC {task.name}", disable=not progress, mininterval=2)

@@ -1,0 +1,132 @@
+"""Read Minari data sets (the D4RL Kitchen and Adroit data sets the paper trains on) straight from their files.
+
+A Minari data set lives at `<root>/<namespace>/<name>/<name>-vN/data/main_data.hdf5`, with `metadata.json`
+(`env_spec`, `dataset_id`, spaces, ...) beside it in `data/` (Minari >= 0.5) or one level up (older versions).
+Each episode is a group `episode_<i>` with `observations (T+1, ...)` (one more row than actions: the final
+observation is included), `actions (T, A)`, `rewards (T,)`, `terminations (T,)`, `truncations (T,)` and
+`infos/...`. Dict observation spaces are nested groups: Franka Kitchen has `observations/observation (T+1, 59)`
+plus `observations/achieved_goal/<task>` and `observations/desired_goal/<task>`.
+
+The `minari` package is not needed: it would rebuild the gymnasium env to decode spaces, which this reader has
+no use for.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+
+import h5py
+import numpy as np
+
+from ogpo import OGPOError
+from ogpo.data.demoset import DemoSet
+
+MAIN_FILE = "main_data.hdf5"
+METADATA_FILE = "metadata.json"
+_EPISODE_NAME = re.compile(r"episode_(\d+)")
+
+
+def find_main_file(path: str) -> str | None:
+    """`main_data.hdf5` for a data-set dir, its `data` dir, or the file itself; None when there is none."""
+    for candidate in (os.path.join(path, "data", MAIN_FILE), os.path.join(path, MAIN_FILE), path):
+        if os.path.isfile(candidate):
+            return candidate
+    return None
+
+
+def _read_metadata(main_file: str) -> dict | None:
+    data_dir = os.path.dirname(os.path.abspath(main_file))
+    for directory in (data_dir, os.path.dirname(data_dir)):
+        candidate = os.path.join(directory, METADATA_FILE)
+        if os.path.isfile(candidate):
+            try:
+                with open(candidate) as f:
+                    return json.load(f)
+            except ValueError as exc:
+                raise OGPOError(f"{candidate} is not valid JSON; download the data set again.") from exc
+    return None
+
+
+def _episode_obs(episode: h5py.Group, obs_key: str, path: str) -> np.ndarray:
+    """Observation rows [T+1, O] of one episode: the dataset itself, or the `obs_key` entry of a dict space."""
+    if "observations" not in episode:
+        raise OGPOError(f"{path}: {episode.name} lacks `observations`; the file is damaged or not a Minari data set.")
+    observations = episode["observations"]
+    if isinstance(observations, h5py.Group):
+        entry = observations.get(obs_key)
+        if not isinstance(entry, h5py.Dataset):
+            entries = []
+            observations.visititems(lambda name, node: entries.append(name) if isinstance(node, h5py.Dataset) else None)
+            raise OGPOError(
+                f"{path}: {episode.name}/observations is a dict space without an entry `{obs_key}`; pass obs_key= "
+                f"one of its entries: {', '.join(sorted(entries))}."
+            )
+        observations = entry
+    rows = observations[()]
+    return rows.reshape(len(rows), -1)
+
+
+def _episode_array(episode: h5py.Group, key: str, path: str) -> np.ndarray:
+    if key not in episode:
+        raise OGPOError(
+            f"{path}: {episode.name} lacks `{key}` (it has {', '.join(sorted(episode))}); a Minari episode needs "
+            f"observations, actions, rewards and terminations. The file is damaged or not a Minari data set."
+        )
+    return episode[key][()]
+
+
+def read_minari(path: str | os.PathLike, obs_key: str = "observation") -> DemoSet:
+    """Load a Minari hdf5 data set; `path` is the data-set dir (`.../complete-v2`), its `data` dir or the file.
+
+    Policy observations are the T states each action was taken from, so each episode's final observation row is
+    dropped. Rewards stay as the file has them (Kitchen: subtasks newly completed per step; Adroit: dense).
+    success[e] = any `infos/success` when the episode records it (Adroit), else any termination (Kitchen
+    terminates once all its subtasks are done). `env_meta` is `metadata.json` when present.
+    """
+    path = os.fspath(path)
+    main_file = find_main_file(path)
+    if main_file is None:
+        raise OGPOError(
+            f"Minari data set not found: looked for {os.path.join(path, 'data', MAIN_FILE)}, "
+            f"{os.path.join(path, MAIN_FILE)} and {path}. Download it with `minari download <dataset_id>` "
+            f"(it lands in ~/.minari/datasets/<dataset_id>) and pass that directory."
+        )
+    try:
+        file = h5py.File(main_file, "r")
+    except OSError as exc:
+        raise OGPOError(f"{main_file} is not a readable hdf5 file (truncated, corrupt or another format); "
+                        f"download the data set again.") from exc
+
+    with file:
+        names = sorted((name for name in file if _EPISODE_NAME.fullmatch(name)),
+                       key=lambda name: int(_EPISODE_NAME.fullmatch(name).group(1)))
+        if not names:
+            raise OGPOError(f"{main_file} holds no episode_<i> groups (top-level keys: "
+                            f"{', '.join(sorted(file)) or 'none'}); it is not a Minari data set.")
+        obs, actions, rewards, lengths, success = [], [], [], [], []
+        for name in names:
+            episode = file[name]
+            rows = _episode_obs(episode, obs_key, main_file)  # [T+1, O]
+            act = _episode_array(episode, "actions", main_file)  # [T, A]
+            reward = _episode_array(episode, "rewards", main_file).reshape(-1)  # [T]
+            terminations = _episode_array(episode, "terminations", main_file).reshape(-1)  # [T]
+            steps = len(act)
+            if steps == 0 or len(rows) != steps + 1 or len(reward) != steps or len(terminations) != steps:
+                raise OGPOError(
+                    f"{main_file}: {name} has {len(rows)} observations, {steps} actions, {len(reward)} rewards "
+                    f"and {len(terminations)} terminations; Minari stores T+1 observations for T >= 1 steps."
+                )
+            infos = episode.get("infos")
+            if isinstance(infos, h5py.Group) and isinstance(infos.get("success"), h5py.Dataset):
+                success.append(bool(np.any(infos["success"][()])))
+            else:
+                success.append(bool(np.any(terminations)))
+            obs.append(rows[:-1])
+            actions.append(act.reshape(steps, -1))
+            rewards.append(reward)
+            lengths.append(steps)
+
+    return DemoSet(np.concatenate(obs), np.concatenate(actions), np.concatenate(rewards), np.cumsum(lengths),
+                   np.array(success), f"{main_file} (Minari)", _read_metadata(main_file))

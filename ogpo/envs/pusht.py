@@ -1,0 +1,361 @@
+"""Push-T with state observations (`pusht`) on gym-pusht's `gym_pusht/PushT-v0`, diffusion_policy's task.
+
+A disc agent (radius 15) pushes a T-shaped block to a fixed goal pose (x 256, y 256, angle pi/4) in a 512x512
+arena. The action is the agent's target position in pixels, [0, 512]^2, tracked by a PD controller at 10 Hz;
+the observation is `[agent_x, agent_y, block_x, block_y, block_angle]` (the layout of diffusion_policy's
+`pusht_cchi_v7_replay.zarr` `data/state`), cast to float32. The reward is the env's own coverage reward,
+`clip(coverage / 0.95, 0, 1)` where coverage is the fraction of the goal T's area the block covers; success is
+coverage > 0.95 (the env's `is_success`), where the env terminates. 300 steps, as in diffusion_policy.
+
+Nothing is rendered: with `obs_type="state"` the env draws only when `render()` is called.
+
+Demonstrations: diffusion_policy's `pusht/pusht_cchi_v7_replay.zarr` and LeRobot's `lerobot/pusht` (human
+teleoperation), or locally `Task.expert`: a scripted push planner that reads the simulator state (`_PushPlanner`,
+rolled by `scripted_demos`). With `expert(50, seed=0)` (action noise std 2 px) it succeeded in 50/50 episodes,
+mean (min-max) length 93.9 (46-156) steps, and still 50/50 at noise std 5 px (mean length 102.8); about 0.5 s per
+episode on one core.
+
+Measured here (2 shared cores, one process, uniform random actions, through the wrapper): ~3600 env steps/s.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import os
+from typing import Any
+
+import gymnasium
+import numpy as np
+from tqdm import tqdm
+
+from ogpo.data.demoset import DemoSet
+from ogpo.envs.registry import Task, episode_seed, register
+
+OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
+ARENA = 512.0
+GOAL_POSE = (256.0, 256.0, np.pi / 4)
+"""The env's fixed goal pose of the block, (x, y, angle)."""
+
+
+class _PushTConvention(gymnasium.Wrapper):
+    """Float32 state observations, actions clipped to the arena, bool `info["success"]`; reward/termination kept."""
+
+    def __init__(self, env: gymnasium.Env):
+        super().__init__(env)
+        self.observation_space = gymnasium.spaces.Box(
+            np.zeros(OBS_DIM, np.float32), np.array([ARENA, ARENA, ARENA, ARENA, 2 * np.pi], np.float32),
+            dtype=np.float32,
+        )
+        self.action_space = gymnasium.spaces.Box(0.0, ARENA, (ACT_DIM,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        obs, info = self.env.reset(seed=seed, options=options)
+        info["success"] = False
+        return np.asarray(obs, dtype=np.float32), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        # The env does not bound its PD target itself; keep it inside the arena the action space declares.
+        action = np.clip(np.asarray(action, dtype=np.float64), 0.0, ARENA)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["success"] = bool(info["is_success"])
+        return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated), info
+
+
+def _import_gym_pusht() -> None:
+    # pygame (imported by gym-pusht for drawing) greets on stdout at import; nothing here draws.
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
+
+
+def _make_env() -> gymnasium.Env:
+    _import_gym_pusht()
+
+    # The passive checker only re-reports the float64 observation space, which the wrapper replaces.
+    env = gymnasium.make(
+        "gym_pusht/PushT-v0", obs_type="state", max_episode_steps=MAX_EPISODE_STEPS, disable_env_checker=True,
+    )
+    return _PushTConvention(env)
+
+
+
+# --- Scripted expert -------------------------------------------------------------------------------------------
+
+DEFAULT_NOISE_STD = 2.0
+"""Std (pixels) of the Gaussian noise added to every expert action before clipping to the arena; the planner is
+closed-loop and corrects for it."""
+
+_T_OUTLINE = np.array(
+    [(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)], dtype=np.float64,
+)
+"""The T's outline in the block's body frame (counter-clockwise): gym-pusht's bar and stem boxes joined."""
+_AGENT_RADIUS = 15.0
+_REACH = (23.0, 488.0)
+"""Range of agent-centre coordinates clear of the arena walls (at 5 and 506, 2 px thick)."""
+_APPROACH_GAP = 4.0
+"""Pre-contact clearance between the agent disc and the block face it is about to push."""
+_PUSH_STEPS = 3
+_PUSH_DEPTHS = (1.0, 3.0, 8.0, 20.0, 40.0)
+"""How far behind the face (pixels) the agent's PD target sits while pushing: from nudges to long shoves."""
+_TRAVEL_COST = 0.01
+"""Pose-error pixels one pixel of walking to a contact point is worth (scaled down near the goal)."""
+
+
+def _rotation(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def _to_world(position: np.ndarray, angle: float, local: np.ndarray) -> np.ndarray:
+    """Block-frame points to world coordinates; pymunk's body position is the block frame's origin."""
+    return np.asarray(local) @ _rotation(angle).T + np.asarray(position)
+
+
+def _pose_error(position: np.ndarray, angle: float, goal: np.ndarray) -> float:
+    """Mean distance (pixels) between the T's outline vertices at a pose and at the goal pose."""
+    here = _to_world(position, angle, _T_OUTLINE)
+    return float(np.linalg.norm(here - _to_world(goal[:2], goal[2], _T_OUTLINE), axis=1).mean())
+
+
+def _contact_candidates(spacing: float = 10.0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(point, outward normal) pairs in the block frame, about `spacing` apart along every edge of the outline."""
+    candidates = []
+    for start, end in zip(_T_OUTLINE, np.roll(_T_OUTLINE, -1, axis=0)):
+        length = float(np.linalg.norm(end - start))
+        direction = (end - start) / length
+        normal = np.array([direction[1], -direction[0]])  # outward for a counter-clockwise outline
+        count = max(1, round(length / spacing))
+        candidates += [(start + direction * (k + 0.5) / count * length, normal) for k in range(count)]
+    return candidates
+
+
+_CANDIDATES = _contact_candidates()
+
+
+class _PushPlanner:
+    """Greedy push planner on the simulator state: pick the push that best reduces the pose error, walk there
+    around the block, push, repeat.
+
+    Every plan tries each contact candidate at each push depth in a scratch copy of the physics (the agent
+    starting at rest at the candidate's pre-contact point, pushing along the inward normal for `_PUSH_STEPS`
+    steps) and ranks pushes by the drop in `_pose_error` less a travel cost along the shortest path to the
+    pre-contact point (a visibility graph around the block inflated by the agent's radius). On arrival the
+    chosen push is simulated again from the agent's actual state to settle its depth; a push that would not
+    help is dropped and another planned. No model of the contact mechanics is needed: gym-pusht damps all
+    velocity every physics step, so the block moves only while pushed, and the scratch physics (same walls, same
+    PD control) predicts a push closely from the poses and the agent's velocity alone.
+    """
+
+    def __init__(self, env: gymnasium.Env):
+        from gym_pusht.envs.pusht import PushTEnv
+
+        self._sim = env.unwrapped
+        self._goal = np.array(GOAL_POSE)  # fixed by gym-pusht (PushTEnv._setup)
+        self._scratch = PushTEnv(obs_type="state")
+        self._scratch._setup()  # builds the pymunk space without drawing anything
+        self.reset()
+
+    def reset(self) -> None:
+        self._phase = "plan"
+        self._plan: tuple[int, float] = (0, _PUSH_DEPTHS[0])  # candidate index, push depth
+        self._pushes_left = 0
+        self._dropped: set[int] = set()
+
+    def act(self) -> np.ndarray:
+        """The agent's next target position, from the current simulator state."""
+        sim = self._sim
+        agent = np.array(sim.agent.position)
+        block, angle = np.array(sim.block.position), float(sim.block.angle)
+        if self._phase == "plan":
+            self._plan = self._choose(agent, block, angle)
+            self._phase = "approach"
+        index, depth = self._plan
+        point, normal = _CANDIDATES[index]
+        if self._phase == "approach":
+            pre_contact = _to_world(block, angle, point + normal * (_AGENT_RADIUS + _APPROACH_GAP))
+            if np.linalg.norm(pre_contact - agent) >= 5.0:
+                return self._walk(agent, pre_contact, block, angle)
+            error = _pose_error(block, angle, self._goal)
+            gain, depth = max(
+                (error - _pose_error(*self._simulate(agent, np.array(sim.agent.velocity), block, angle, index, d),
+                                     self._goal), d)
+                for d in _PUSH_DEPTHS
+            )
+            if gain <= 0:  # the push would not help from here after all: plan another
+                self._dropped.add(index)
+                self._phase = "plan"
+                return self.act()
+            self._dropped.clear()
+            self._plan, self._phase, self._pushes_left = (index, depth), "push", _PUSH_STEPS
+        self._pushes_left -= 1
+        if self._pushes_left <= 0:
+            self._phase = "plan"
+        return _to_world(block, angle, point + normal * (_AGENT_RADIUS - depth))
+
+    def _simulate(self, agent: np.ndarray, velocity: np.ndarray, block: np.ndarray, angle: float, index: int,
+                  depth: float) -> tuple[np.ndarray, float]:
+        """Block pose after pushing candidate `index` at `depth` for `_PUSH_STEPS` steps, in the scratch physics."""
+        env = self._scratch
+        point, normal = _CANDIDATES[index]
+        target_local = point + normal * (_AGENT_RADIUS - depth)
+        # Angle before position: pymunk rotates about the centre of gravity, which is not the body origin.
+        env.block.angle, env.block.position = angle, tuple(block)
+        env.block.velocity, env.block.angular_velocity = (0.0, 0.0), 0.0
+        env.agent.position, env.agent.velocity = tuple(agent), tuple(velocity)
+        substeps = int(1 / (env.dt * env.control_hz))
+        for _ in range(_PUSH_STEPS):
+            tx, ty = _to_world(env.block.position, env.block.angle, target_local)
+            for _ in range(substeps):  # gym-pusht's PD control of the agent, as in PushTEnv.step
+                (px, py), (vx, vy) = env.agent.position, env.agent.velocity
+                env.agent.velocity = (vx + (env.k_p * (tx - px) - env.k_v * vx) * env.dt,
+                                      vy + (env.k_p * (ty - py) - env.k_v * vy) * env.dt)
+                env.space.step(env.dt)
+        return np.array(env.block.position), float(env.block.angle)
+
+    def _choose(self, agent: np.ndarray, block: np.ndarray, angle: float) -> tuple[int, float]:
+        import shapely.geometry as sg
+
+        error = _pose_error(block, angle, self._goal)
+        outline = sg.Polygon(_to_world(block, angle, _T_OUTLINE))
+        gains = []
+        for index, (point, normal) in enumerate(_CANDIDATES):
+            pre_contact = _to_world(block, angle, point + normal * (_AGENT_RADIUS + _APPROACH_GAP))
+            reachable = all(_REACH[0] <= v <= _REACH[1] for v in pre_contact)
+            # Contacts in the T's inner corners have no room for the disc.
+            if index in self._dropped or not reachable or outline.distance(sg.Point(pre_contact)) < _AGENT_RADIUS + 1:
+                continue
+            for depth in _PUSH_DEPTHS:
+                after = self._simulate(pre_contact, np.zeros(2), block, angle, index, depth)
+                gains.append((error - _pose_error(*after, self._goal), index, depth, pre_contact))
+        if not gains:
+            if self._dropped:  # every reachable candidate was dropped: start afresh
+                self._dropped.clear()
+                return self._choose(agent, block, angle)
+            return 0, _PUSH_DEPTHS[0]  # nothing reachable (never seen): walk towards a face and replan
+        # Path lengths cost a visibility-graph search each: only for the best few contacts.
+        gains.sort(key=lambda g: -g[0])
+        travel_cost = _TRAVEL_COST * min(1.0, error / 30.0)
+        best, tried = None, set()
+        for gain, index, depth, pre_contact in gains:
+            if index in tried:
+                continue
+            tried.add(index)
+            score = gain - travel_cost * self._path(agent, pre_contact, block, angle)[1]
+            if best is None or score > best[0]:
+                best = (score, index, depth)
+            if len(tried) == 8:
+                break
+        return best[1], best[2]
+
+    def _path(self, start: np.ndarray, goal: np.ndarray, block: np.ndarray, angle: float
+              ) -> tuple[list[np.ndarray] | None, float]:
+        """Shortest path from `start` to `goal` that keeps the agent off the block: (waypoints, length)."""
+        import shapely.geometry as sg
+
+        outline = sg.Polygon(_to_world(block, angle, _T_OUTLINE))
+        keep_out = outline.buffer(_AGENT_RADIUS - 0.5, join_style=2)
+        nodes = [np.array(p) for p in outline.buffer(_AGENT_RADIUS + 5.0, join_style=2).exterior.coords[:-1]]
+        points = [start] + [p for p in nodes if all(_REACH[0] <= v <= _REACH[1] for v in p)] + [goal]
+
+        def clear(a: np.ndarray, b: np.ndarray) -> bool:
+            return not keep_out.intersects(sg.LineString([a, b]))
+
+        if clear(start, goal):
+            return [goal], float(np.linalg.norm(goal - start))
+        last = len(points) - 1
+        dist, prev, heap = [math.inf] * len(points), [-1] * len(points), [(0.0, 0)]
+        dist[0] = 0.0
+        while heap:  # Dijkstra over the inflated outline's corners
+            d, i = heapq.heappop(heap)
+            if i == last:
+                break
+            if d > dist[i]:
+                continue
+            for j in range(1, len(points)):
+                if j != i and clear(points[i], points[j]):
+                    nd = d + float(np.linalg.norm(points[j] - points[i]))
+                    if nd < dist[j]:
+                        dist[j], prev[j] = nd, i
+                        heapq.heappush(heap, (nd, j))
+        if dist[last] == math.inf:
+            return None, math.inf
+        waypoints, j = [], last
+        while j != 0:
+            waypoints.append(points[j])
+            j = prev[j]
+        return waypoints[::-1], dist[last]
+
+    def _walk(self, agent: np.ndarray, target: np.ndarray, block: np.ndarray, angle: float) -> np.ndarray:
+        """Next waypoint towards `target` around the block; first step clear if the agent is against it."""
+        import shapely.geometry as sg
+        from shapely.ops import nearest_points
+
+        outline = sg.Polygon(_to_world(block, angle, _T_OUTLINE))
+        if outline.distance(sg.Point(agent)) < _AGENT_RADIUS - 0.5:
+            nearest = np.array(nearest_points(outline, sg.Point(agent))[0].coords[0])
+            away = agent - nearest
+            return agent + away / (np.linalg.norm(away) + 1e-9) * 25.0
+        waypoints, _ = self._path(agent, target, block, angle)
+        return target if waypoints is None else waypoints[0]
+
+
+def scripted_demos(num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
+    """Roll the scripted push planner for `num_episodes` episodes with Gaussian action noise (pixels).
+
+    Episode e is reset with `episode_seed(seed, 0, e)` and draws its noise from the same seed, so it does not
+    depend on how many episodes are requested. Each step records the observation it was taken from, the executed
+    (noisy, clipped) action and the task reward; an episode stops at success or the 300-step limit.
+    """
+    env = _make_env()
+    planner = _PushPlanner(env)
+    observations, actions, rewards, episode_ends, successes = [], [], [], [], []
+    try:
+        for episode in tqdm(range(num_episodes), desc="pusht planner", disable=num_episodes <= 20):
+            reset_seed = episode_seed(seed, 0, episode)
+            noise = np.random.default_rng(reset_seed)
+            obs, _ = env.reset(seed=reset_seed)
+            planner.reset()
+            success = False
+            for _ in range(MAX_EPISODE_STEPS):
+                action = planner.act() + noise.normal(0.0, noise_std, ACT_DIM)
+                # Cast before stepping so the recorded action is bit-for-bit the executed one.
+                action = np.clip(action, 0.0, ARENA).astype(np.float32)
+                next_obs, reward, terminated, truncated, info = env.step(action)
+                observations.append(obs)
+                actions.append(action)
+                rewards.append(reward)
+                success |= info["success"]
+                obs = next_obs
+                if terminated or truncated:
+                    break
+            episode_ends.append(len(observations))
+            successes.append(success)
+    finally:
+        env.close()
+    return DemoSet(
+        np.stack(observations), np.stack(actions), np.asarray(rewards), np.asarray(episode_ends),
+        np.asarray(successes),
+        source=f"pusht scripted push planner ({num_episodes} episodes, seed {seed}, noise std {noise_std} px)",
+    )
+
+
+register(Task(
+    name="pusht",
+    suite="pusht",
+    obs_dim=OBS_DIM,
+    act_dim=ACT_DIM,
+    max_episode_steps=MAX_EPISODE_STEPS,
+    make_env=_make_env,
+    reward=(
+        "the env's coverage reward clip(coverage / 0.95, 0, 1) each step; success = coverage > 0.95, which ends "
+        "the episode"
+    ),
+    demo_source=(
+        "diffusion_policy pusht_cchi_v7_replay.zarr / LeRobot lerobot/pusht (human teleoperation); locally a "
+        f"scripted push planner on the simulator state, action noise std {DEFAULT_NOISE_STD} px"
+    ),
+    expert=scripted_demos,
+    action_low=0.0,
+    action_high=ARENA,
+    datasets=("pusht/pusht_cchi_v7_replay.zarr", "lerobot/pusht"),
+))

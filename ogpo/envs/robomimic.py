@@ -1,0 +1,194 @@
+"""Robomimic's tasks on robosuite 1.5 with low-dim observations: `lift`, `can`, `square`, `tool_hang`, `transport`.
+
+The environment is the one robomimic's data sets were recorded in: the Panda arm(s) under an OSC_POSE delta
+controller at 20 Hz, with the observation robomimic builds for low-dim policies, i.e. the concatenation (in this
+order) of `robot0_eef_pos` (3), `robot0_eef_quat` (4), `robot0_gripper_qpos` (2), for `transport` the same three
+for `robot1`, and `object` (robosuite's `object-state`). The reward is -1 per step until the task's success check
+holds and 0 on that step, which ends the episode; episode limits are the papers' (300/300/400/700/800).
+
+A robomimic hdf5 file stores the environment it was recorded in as `env_args` (JSON: `env_name`, `type`,
+`env_kwargs`). `Task.with_env_meta(env_args)` rebuilds the task from it, converting robosuite-1.4 controller
+configs with robosuite's own `refactor_composite_controller_config`, so fine-tuning runs in the exact recorded
+environment. Without a file the task uses `default_env_args`, robomimic's recording settings.
+
+Robosuite runs at 120-170 steps/s per core for the single-arm tasks here (50 for `transport`), slow enough that
+several envs are stepped in worker processes (`Task.env_workers`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import functools
+import logging
+from dataclasses import dataclass, replace
+from typing import Any, Iterator
+
+import gymnasium
+import numpy as np
+
+from ogpo import OGPOError
+from ogpo.envs.registry import Task, register
+
+# The controller of robomimic's data sets, in robosuite 1.4's per-arm format (as their `env_args` store it).
+ROBOMIMIC_OSC_POSE = {
+    "type": "OSC_POSE", "input_max": 1, "input_min": -1,
+    "output_max": [0.05, 0.05, 0.05, 0.5, 0.5, 0.5], "output_min": [-0.05, -0.05, -0.05, -0.5, -0.5, -0.5],
+    "kp": 150, "damping": 1, "impedance_mode": "fixed", "kp_limits": [0, 300], "damping_limits": [0, 10],
+    "position_limits": None, "orientation_limits": None, "uncouple_pos_ori": True, "control_delta": True,
+    "interpolation": None, "ramp_ratio": 0.2,
+}
+
+ROBOT_KEYS = (("eef_pos", 3), ("eef_quat", 4), ("gripper_qpos", 2))
+"""Per-robot low-dim keys robomimic puts first in every observation, in this order (`robot<i>_<key>`)."""
+
+
+@dataclass(frozen=True)
+class _Spec:
+    env_name: str
+    """robosuite environment class name (robomimic's `env_name`)."""
+    num_robots: int
+    object_dim: int
+    max_episode_steps: int
+    goal: str
+    """What success means, for the task's reward description."""
+    dataset: str
+    """robomimic's proficient-human low-dim file, relative to a robomimic `datasets/` root."""
+    extra_kwargs: tuple[tuple[str, Any], ...] = ()
+
+
+_TASKS: dict[str, _Spec] = {
+    "lift": _Spec("Lift", 1, 10, 300, "the cube is lifted", "lift/ph/low_dim_v15.hdf5"),
+    "can": _Spec("PickPlaceCan", 1, 14, 300, "the can is in its bin", "can/ph/low_dim_v15.hdf5"),
+    "square": _Spec("NutAssemblySquare", 1, 14, 400, "the square nut is on its peg", "square/ph/low_dim_v15.hdf5"),
+    "tool_hang": _Spec("ToolHang", 1, 44, 700, "the tool hangs on the frame", "tool_hang/ph/low_dim_v15.hdf5"),
+    "transport": _Spec("TwoArmTransport", 2, 41, 800, "the hammer is in the target bin",
+                       "transport/ph/low_dim_v15.hdf5", (("env_configuration", "single-arm-opposed"),)),
+}
+
+
+def obs_keys(num_robots: int) -> list[tuple[str, int]]:
+    """robomimic's low-dim observation keys and sizes, in concatenation order (`object` last, size from the env)."""
+    return [(f"robot{r}_{key}", dim) for r in range(num_robots) for key, dim in ROBOT_KEYS]
+
+
+def default_env_args(name: str) -> dict:
+    """The `env_args` robomimic records for task `name` (robosuite type 1, low-dim, no rendering)."""
+    spec = _TASKS[name]
+    return {
+        "env_name": spec.env_name,
+        "type": 1,
+        "env_kwargs": {
+            "robots": ["Panda"] * spec.num_robots, "controller_configs": copy.deepcopy(ROBOMIMIC_OSC_POSE),
+            "control_freq": 20, "reward_shaping": False, "use_object_obs": True, "use_camera_obs": False,
+            "has_renderer": False, "has_offscreen_renderer": False, "ignore_done": True, **dict(spec.extra_kwargs),
+        },
+    }
+
+
+@contextlib.contextmanager
+def _quiet_robosuite() -> Iterator[None]:
+    # robosuite logs macro-file, robosuite_models and mink warnings on import and an INFO line per controller
+    # load; none of them concerns low-dim Panda tasks. A filter, because importing robosuite resets the level.
+    logger = logging.getLogger("robosuite_logs")
+    only_errors = logging.Filter()
+    only_errors.filter = lambda record: record.levelno >= logging.ERROR
+    logger.addFilter(only_errors)
+    try:
+        yield
+    finally:
+        logger.removeFilter(only_errors)
+
+
+def make_robosuite_env(env_args: dict):
+    """The raw robosuite env for robomimic `env_args`, controller converted to robosuite 1.5 and rendering off."""
+    with _quiet_robosuite():
+        import robosuite
+        from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
+
+        kwargs = copy.deepcopy(env_args["env_kwargs"])
+        robots = kwargs.pop("robots")
+        robots = [robots] if isinstance(robots, str) else list(robots)
+        controller = kwargs.pop("controller_configs")
+        kwargs["controller_configs"] = refactor_composite_controller_config(controller, robots[0], ["right"])
+        # Rendering and camera observations are never used by low-dim policies; `ignore_done` because the
+        # episode limit is the task's, enforced by VecEnv. `hard_reset=False` keeps the compiled model between
+        # episodes (a fresh model per reset costs more than an episode's worth of steps for short episodes).
+        kwargs.update(has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
+                      ignore_done=True, hard_reset=False)
+        for unused in ("camera_depths", "camera_heights", "camera_widths", "camera_names", "render_camera"):
+            kwargs.pop(unused, None)
+        return robosuite.make(env_args["env_name"], robots=robots, **kwargs)
+
+
+class RobomimicEnv(gymnasium.Env):
+    """A robosuite env in the task convention: flat float32 low-dim observation, -1/0 reward, end at success."""
+
+    def __init__(self, env_args: dict, spec: _Spec):
+        self.env_args, self.spec_ = env_args, spec
+        self.sim_env = make_robosuite_env(env_args)
+        self.keys = [key for key, _ in obs_keys(spec.num_robots)] + ["object-state"]
+        obs_dim = sum(dim for _, dim in obs_keys(spec.num_robots)) + spec.object_dim
+        low, high = self.sim_env.action_spec
+        self.observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32)
+        self.action_space = gymnasium.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    def _flatten(self, obs: dict) -> np.ndarray:
+        return np.concatenate([obs[key] for key in self.keys]).astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        if seed is not None:
+            # robosuite's placement samplers and robot init noise share the env's Generator object, so
+            # reseeding it in place reseeds all of them.
+            self.sim_env.rng.bit_generator.state = np.random.default_rng(seed).bit_generator.state
+        obs = self.sim_env.reset()
+        return self._flatten(obs), {"success": False}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        obs, _, _, _ = self.sim_env.step(np.asarray(action, dtype=np.float64))
+        success = bool(self.sim_env._check_success())
+        return self._flatten(obs), 0.0 if success else -1.0, success, False, {"success": success}
+
+    def sim_state(self) -> np.ndarray:
+        """MuJoCo's flattened state, what robomimic files store as `states`."""
+        return np.asarray(self.sim_env.sim.get_state().flatten(), dtype=np.float64)
+
+    def close(self) -> None:
+        self.sim_env.close()
+
+
+def _task_from_env_meta(task: Task, env_args: dict) -> Task:
+    spec = _TASKS[task.name]
+    if env_args.get("env_name") != spec.env_name or env_args.get("type", 1) != 1:
+        raise OGPOError(
+            f"the demonstration file was recorded in {env_args.get('env_name')!r} (env type {env_args.get('type')}), "
+            f"but task {task.name!r} is robosuite {spec.env_name!r}; pass `--train.task` for that file's task"
+        )
+    return replace(task, make_env=functools.partial(RobomimicEnv, env_args, spec))
+
+
+def _scripted_demos(name: str, num_episodes: int, seed: int):
+    from ogpo.envs.robosuite_experts import expert_demos
+
+    return expert_demos(name, num_episodes, seed)
+
+
+for _name, _spec in _TASKS.items():
+    _obs_dim = sum(dim for _, dim in obs_keys(_spec.num_robots)) + _spec.object_dim
+    register(Task(
+        name=_name,
+        suite="robomimic",
+        obs_dim=_obs_dim,
+        act_dim=7 * _spec.num_robots,
+        max_episode_steps=_spec.max_episode_steps,
+        make_env=functools.partial(RobomimicEnv, default_env_args(_name), _spec),
+        reward=f"-1 per step until {_spec.goal}, 0 on the success step, which ends the episode",
+        demo_source=(
+            f"robomimic hdf5 (`{_spec.dataset}`, proficient-human)"
+            + (", or the local scripted expert" if _name in ("lift", "can", "square") else "")
+        ),
+        expert=functools.partial(_scripted_demos, _name) if _name in ("lift", "can", "square") else None,
+        datasets=(_spec.dataset, _spec.dataset.replace("_v15", "_v141"), _spec.dataset.replace("_v15", "")),
+        env_workers=True,
+        with_env_meta=_task_from_env_meta,
+    ))

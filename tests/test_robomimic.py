@@ -1,0 +1,120 @@
+"""Robomimic tasks on robosuite 1.5: construction, seeding, chunked episodes, rebuilding from a file's env_args."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ogpo import OGPOError
+from ogpo.data import read_demos, write_demos
+from ogpo.data.demoset import DemoSet
+from ogpo.envs.registry import get_task, task_from_metadata
+from ogpo.envs.robomimic import default_env_args
+from ogpo.envs.vector import VecEnv
+from ogpo.utils import task_metadata
+
+SIZES = {"lift": (19, 7, 300), "can": (23, 7, 300), "square": (23, 7, 400), "tool_hang": (53, 7, 700),
+         "transport": (59, 14, 800)}
+
+
+def test_importing_the_suite_does_not_load_robosuite() -> None:
+    code = "import sys, ogpo.envs.robomimic; assert 'robosuite' not in sys.modules and 'mujoco' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("name", list(SIZES))
+def test_task_constructs_seeds_and_follows_the_convention(name: str) -> None:
+    task = get_task(name)
+    assert (task.obs_dim, task.act_dim, task.max_episode_steps) == SIZES[name]
+    env = task.make_env()
+    try:
+        first, _ = env.reset(seed=7)
+        again, _ = env.reset(seed=7)
+        other, _ = env.reset(seed=8)
+        assert first.shape == (task.obs_dim,) and first.dtype == np.float32
+        np.testing.assert_array_equal(first, again)
+        assert not np.array_equal(first, other)  # object placement depends on the seed
+        obs, reward, terminated, truncated, info = env.step(np.zeros(task.act_dim, np.float32))
+        assert obs.shape == (task.obs_dim,) and reward == -1.0 and not terminated and info["success"] is False
+    finally:
+        env.close()
+
+
+def test_observation_is_robomimics_low_dim_concatenation() -> None:
+    env = get_task("lift").make_env()
+    try:
+        obs, _ = env.reset(seed=0)
+        raw = env.sim_env._get_observations(force_update=True)
+        expected = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"],
+                                   raw["object-state"]])
+        np.testing.assert_allclose(obs, expected, rtol=0, atol=1e-6)
+    finally:
+        env.close()
+
+
+def test_success_is_rewarded_zero_and_ends_the_episode() -> None:
+    env = get_task("lift").make_env()
+    try:
+        env.reset(seed=0)
+        sim = env.sim_env.sim
+        # Raise the cube 10 cm: Lift's success check is the cube above the table by 4 cm.
+        joint = env.sim_env.cube.joints[0]
+        qpos = sim.data.get_joint_qpos(joint).copy()
+        qpos[2] += 0.10
+        sim.data.set_joint_qpos(joint, qpos)
+        sim.forward()
+        _, reward, terminated, _, info = env.step(np.zeros(7, np.float32))
+        assert info["success"] and reward == 0.0 and terminated
+    finally:
+        env.close()
+
+
+def test_chunked_episodes_in_worker_processes_count_every_step() -> None:
+    task = get_task("lift")
+    vec = VecEnv(task, 2, seed=0, workers=2)
+    try:
+        assert vec.num_workers == 2
+        vec.start(1)
+        total, finished = 0, []
+        rng = np.random.default_rng(0)
+        while not vec.all_idle:
+            chunk = vec.step_chunk(rng.uniform(-1, 1, (2, 7, 7)).astype(np.float32))  # 7 does not divide 300
+            total += chunk.num_steps
+            finished += chunk.finished
+        assert [r.length for r in finished] == [300, 300] and total == 600
+    finally:
+        vec.close()
+
+
+def _random_demos(task, env_args: dict, episodes: int = 2, steps: int = 5) -> DemoSet:
+    rng = np.random.default_rng(0)
+    n = episodes * steps
+    return DemoSet(rng.normal(size=(n, task.obs_dim)), rng.uniform(-1, 1, (n, task.act_dim)), -np.ones(n),
+                   np.arange(1, episodes + 1) * steps, np.zeros(episodes, bool), "random", env_args)
+
+
+def test_env_is_rebuilt_from_a_files_env_args(tmp_path) -> None:
+    task = get_task("lift")
+    env_args = default_env_args("lift")
+    env_args["env_kwargs"]["controller_configs"]["kp"] = 90  # a robosuite-1.4 per-arm config, not the default
+    path = write_demos(tmp_path / "lift.hdf5", _random_demos(task, env_args))
+    demos = read_demos(path, task)
+    rebuilt = task.in_env(demos.env_meta)
+    assert rebuilt.env_meta == env_args
+    # A checkpoint records the metadata, and loading rebuilds the same environment without extra flags.
+    env = task_from_metadata(task_metadata(rebuilt)).make_env()
+    try:
+        arm = env.sim_env.robots[0].part_controllers["right"]
+        assert np.allclose(arm.kp[:3], 90)  # the 1.4 config was converted and applied
+    finally:
+        env.close()
+
+
+def test_a_file_from_another_environment_is_refused(tmp_path) -> None:
+    env_args = copy.deepcopy(default_env_args("can"))
+    with pytest.raises(OGPOError, match="PickPlaceCan.*lift"):
+        get_task("lift").in_env(env_args)
