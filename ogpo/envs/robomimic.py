@@ -103,7 +103,11 @@ def _quiet_robosuite() -> Iterator[None]:
 def make_robosuite_env(env_args: dict):
     """The raw robosuite env for robomimic `env_args`, controller converted to robosuite 1.5 and rendering off."""
     with _quiet_robosuite():
-        import robosuite
+        try:
+            import robosuite
+        except ModuleNotFoundError as err:
+            raise OGPOError("the robomimic tasks need robosuite: `pip install --no-deps robosuite==1.5.2` (its "
+                            "other dependencies come with ogpo; see the README's install section)") from err
         from robosuite.controllers.composite.composite_controller_factory import refactor_composite_controller_config
 
         kwargs = copy.deepcopy(env_args["env_kwargs"])
@@ -113,9 +117,11 @@ def make_robosuite_env(env_args: dict):
         kwargs["controller_configs"] = refactor_composite_controller_config(controller, robots[0], ["right"])
         # Rendering and camera observations are never used by low-dim policies; `ignore_done` because the
         # episode limit is the task's, enforced by VecEnv. `hard_reset=False` keeps the compiled model between
-        # episodes (a fresh model per reset costs more than an episode's worth of steps for short episodes).
+        # episodes: a fresh model costs ~0.25 s per reset here, more than a whole successful Lift episode. The
+        # model is then built once, so what robosuite randomises at build time (Lift's cube size, 2.0-2.2 cm) is
+        # drawn from a fixed build seed: every env instance is the same and any episode replays exactly.
         kwargs.update(has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
-                      ignore_done=True, hard_reset=False)
+                      ignore_done=True, hard_reset=False, seed=0)
         for unused in ("camera_depths", "camera_heights", "camera_widths", "camera_names", "render_camera"):
             kwargs.pop(unused, None)
         return robosuite.make(env_args["env_name"], robots=robots, **kwargs)
