@@ -49,8 +49,8 @@ def cmd_tasks(args) -> None:
 def cmd_algos(args) -> None:
     from ogpo.algos import ALGORITHMS
 
-    for name, (_, description) in ALGORITHMS.items():
-        print(f"{name:<10} [flow] {description}")
+    for name, info in ALGORITHMS.items():
+        print(f"{name:<10} [{'|'.join(info.policies)}] {info.description}")
 
 
 def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None):
@@ -224,7 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
-    _config_parser(p, ("train", "policy", "critic", "actor"))
+    from ogpo.config import METHOD_SECTIONS
+
+    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS))
     p.set_defaults(func=cmd_finetune)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes")

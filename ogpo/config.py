@@ -20,15 +20,15 @@ from ogpo import OGPOError
 @dataclass
 class PolicyConfig:
     kind: str = "flow"
-    """Generative policy type (flow)."""
+    """Generative policy type: flow (flow matching, SDE chains) or diffusion (DDPM, DDIM for ode)."""
     horizon: int = 4
     """Action chunk length H executed open-loop per policy call."""
     denoising_steps: int = 10
     """Number K of denoising (Euler) steps per action."""
     hidden_dim: int = 512
-    """Width of the velocity MLP."""
+    """Width of the policy MLP (velocity or epsilon network)."""
     num_layers: int = 4
-    """Hidden layers of the velocity MLP."""
+    """Hidden layers of the policy MLP."""
     time_embed_dim: int = 32
     """Size of the sinusoidal time embedding."""
     sigma: float = 0.05
@@ -39,6 +39,8 @@ class PolicyConfig:
     """Clip SDE noise draws to +-this many stds (0 disables)."""
     normalize_log_prob: bool = True
     """Divide chain log-probs by K*D (per-dim, per-step ratio); false gives the paper's plain product."""
+    min_std: float = 0.1
+    """Lower clip of the diffusion step std for sampling and log-probs (DPPO)."""
 
 
 @dataclass
@@ -119,6 +121,10 @@ class PretrainConfig:
     """Evaluation episodes per clip-BC check."""
     clip_threshold: float = 0.45
     """Stop BC once evaluated success reaches this (weak start); <=0 or >1 trains for max_steps."""
+    clip_ceiling: float = 0.5
+    """An evaluation above this overshot the weak start: roll back to the previous one and evaluate twice as often."""
+    clip_rollbacks: int = 3
+    """Most rollbacks before an overshooting checkpoint is accepted (reported as `bc_overshoot`)."""
 
 
 @dataclass
@@ -126,7 +132,7 @@ class TrainConfig:
     task: str = "cube-single"
     """Task name (see `ogpo tasks`)."""
     algo: str = "ogpo+"
-    """Fine-tuning method: ogpo, ogpo+ or ogpo+ca."""
+    """Fine-tuning method (see `ogpo algos`): ogpo, ogpo+, ogpo+ca or a baseline (awr, fpo, bptt, qc, dsrl, expo)."""
     seed: int = 0
     """Seed of networks, sampling and environment resets."""
     device: str = "cpu"
@@ -165,6 +171,91 @@ class TrainConfig:
     """torch CPU threads (0 keeps torch's default)."""
 
 
+# Settings of the methods OGPO is compared with (REFERENCE.md section 4 gives their public code's defaults).
+# Each method file under algos/ reads only its own section; the shared critic, actor schedule and policy
+# settings above apply to every method.
+
+
+@dataclass
+class AWRConfig:
+    variant: str = "symmetric"
+    """Advantage weighting: symmetric exp(A/beta), asymmetric, or positive (only A > 0 is cloned)."""
+    beta: float = 1.0
+    """Temperature beta of the weights exp(A/beta)."""
+    max_weight: float = 20.0
+    """Upper clamp of the advantage weights."""
+    num_samples: int = 16
+    """Monte-Carlo (t, eps) draws of each sampled action's flow-matching loss."""
+    normalize: bool = True
+    """Divide the weights by their batch mean (reference code), so beta sets relative weights, not the step size."""
+    sample_mode: str = "ode"
+    """How the EMA policy draws the N_group weighted actions per state: ode (reference code) or sde (OGPO's chains)."""
+
+
+@dataclass
+class FPOConfig:
+    num_samples: int = 16
+    """Monte-Carlo (t, eps) draws of the conditional flow-matching loss per action."""
+    per_sample: bool = True
+    """One clipped ratio per (t, eps) draw (FPO++, reference default); false averages the loss gap over draws first."""
+    loss_clamp: float = 4.0
+    """Clip each CFM loss to [0, this] before differencing (<=0 disables)."""
+    diff_clamp: float = 5.0
+    """Clip the CFM loss difference (the log-ratio) to +-this."""
+    huber_delta: float = 0.0
+    """0: squared-error CFM loss (FPO); >0: Huber loss with this delta (reference FPO++ scripts use 1.0)."""
+    sample_mode: str = "ode"
+    """How the EMA policy draws the N_group scored actions per state: ode (reference code) or sde (OGPO's chains)."""
+
+
+@dataclass
+class BPTTConfig:
+    mode: str = "ode"
+    """Chain the Q gradient is backpropagated through: ode (deterministic) or sde."""
+    num_samples: int = 4
+    """Initial noises per replay state whose Q is maximised (reference bptt_num_samples)."""
+    critic: str = "online"
+    """Critic to differentiate: online (DDPG-style) or target (reference code); heads combined as target_aggregation."""
+
+
+@dataclass
+class QCConfig:
+    best_of_n: int = 32
+    """Samples per state ranked by Q for acting and for TD targets."""
+
+
+@dataclass
+class DSRLConfig:
+    noise_action_scale: float = 1.5
+    """Magnitude bound of the SAC policy's action in the GCP's initial-noise space."""
+    sac_lr: float = 3e-4
+    """Adam learning rate of the noise policy and of its entropy temperature (DSRL: 3e-4)."""
+    init_temperature: float = 1.0
+    """Initial SAC entropy temperature alpha, then tuned automatically (SB3 default 1.0)."""
+    target_entropy: float = 0.0
+    """SAC target entropy per noise dimension, of the unscaled tanh action (DSRL: 0)."""
+    num_min_qs: int = 2
+    """TD targets and the noise policy use the min over this many random critic heads (DSRL: min of 2); 0: all heads by critic.target_aggregation."""
+    backup_entropy: bool = True
+    """Subtract alpha * log pi(w'|s') in the TD target (SB3's soft backup, which DSRL runs on)."""
+
+
+@dataclass
+class EXPOConfig:
+    edit_scale: float = 0.05
+    """beta: bound of the Gaussian edit added to a base-policy action."""
+    num_samples: int = 8
+    """Base samples (and as many edited ones) ranked by Q when acting."""
+    sac_lr: float = 3e-4
+    """Adam learning rate of the edit policy and of its entropy temperature (EXPO: 3e-4)."""
+    init_temperature: float = 1.0
+    """Initial SAC entropy temperature alpha of the edit policy, then tuned automatically (EXPO: 1.0)."""
+    target_entropy: float = -0.5
+    """SAC target entropy per action-chunk dimension, of the unscaled tanh edit (RLPD/EXPO: -1/2)."""
+    num_min_qs: int = 2
+    """Acting and TD targets rank by the min over this many random target heads (EXPO: 2 of 10); 0: all heads by critic.target_aggregation."""
+
+
 @dataclass
 class RunConfig:
     preset: str = "paper"
@@ -174,6 +265,12 @@ class RunConfig:
     critic: CriticConfig = field(default_factory=CriticConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
     pretrain: PretrainConfig = field(default_factory=PretrainConfig)
+    awr: AWRConfig = field(default_factory=AWRConfig)
+    fpo: FPOConfig = field(default_factory=FPOConfig)
+    bptt: BPTTConfig = field(default_factory=BPTTConfig)
+    qc: QCConfig = field(default_factory=QCConfig)
+    dsrl: DSRLConfig = field(default_factory=DSRLConfig)
+    expo: EXPOConfig = field(default_factory=EXPOConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -186,7 +283,9 @@ class RunConfig:
         return cfg
 
 
-SECTIONS = ("train", "policy", "critic", "actor", "pretrain")
+SECTIONS = ("train", "policy", "critic", "actor", "pretrain", "awr", "fpo", "bptt", "qc", "dsrl", "expo")
+METHOD_SECTIONS = SECTIONS[5:]
+"""Sections that only one method reads (shown in `ogpo finetune --help` under that method's name)."""
 
 # The paper preset is the dataclass defaults (REFERENCE.md section 3). The CPU preset keeps the algorithm and
 # shrinks compute so a 2-core machine fine-tunes cube-single in minutes.
@@ -210,12 +309,22 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
     "ogpo": {"actor.bc_weight": 0.0, "actor.advantage": "vanilla", "actor.critic_on_success": False},
     "ogpo+": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
     "ogpo+ca": {"actor.bc_weight": 1.0, "actor.advantage": "conservative", "actor.critic_on_success": True},
+    # Other extractions on the OGPO+ recipe (critic, success-buffer BC and critic batches): only the actor loss differs.
+    "awr": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
+    "fpo": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
+    "bptt": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
+    # Off-policy baselines on the plain replay buffer (no success-buffer BC or critic batches); see algos/qc.py etc.
+    "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
 }
 
 CHOICES: dict[str, tuple[str, ...]] = {
-    "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow",),
+    "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
     "actor.advantage": ("vanilla", "conservative"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
+    "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),
+    "fpo.sample_mode": ("ode", "sde"), "bptt.mode": ("ode", "sde"), "bptt.critic": ("online", "target"),
 }
 
 

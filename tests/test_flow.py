@@ -322,3 +322,16 @@ def test_bc_training_moves_ode_samples_to_modes():
     assert near_modes(after) > 0.75, near_modes(after)
     assert 0.35 < (after > 0).float().mean().item() < 0.65  # both modes kept
     assert (after.abs() < 0.25).float().mean().item() < 0.15  # little mass between the modes
+
+
+@pytest.mark.parametrize("mode", ["ode", "sde"])
+def test_denoise_reproduces_sample_chain_from_the_same_noise_and_is_differentiable(mode):
+    policy = small_policy(clip=True)
+    obs = torch.randn(3, 4)
+    chain = policy.sample_chain(obs, 1, mode, generator=torch.Generator().manual_seed(0), with_log_prob=False)
+    gen = torch.Generator().manual_seed(0)
+    noise = torch.randn(3, 1, policy.chunk_dim, generator=gen)[:, 0]  # the chain's first draw
+    actions = policy.denoise(obs, noise, mode, generator=gen)
+    torch.testing.assert_close(actions, chain.actions[:, 0], atol=1e-6, rtol=0)
+    actions.sum().backward()
+    assert all(p.grad is not None for p in policy.velocity.parameters())

@@ -15,6 +15,7 @@ from ogpo.buffers import ReplayBuffer
 from ogpo.config import CriticConfig, build_config
 from ogpo.critics import CriticEnsemble, EnsembleLayerNorm, EnsembleLinear, aggregate, critic_loss, ema_update, td_target
 from ogpo.policies import make_policy
+from helpers import filled_replay, same, snapshot
 
 
 # --------------------------------------------------------------------------------------------------------------
@@ -116,26 +117,6 @@ def tiny_algo(seed=0, **overrides):
     cfg = build_config("cpu", task="toy-bimodal", algo="ogpo", overrides={**base, **overrides})
     policy = make_policy(1, 2, cfg.policy)
     return make_algorithm(policy, cfg)
-
-
-def filled_replay(num_steps=40, seed=0):
-    gen = torch.Generator().manual_seed(seed)
-    replay = ReplayBuffer(num_rows=2, capacity=128, obs_dim=1, act_dim=2)
-    rows = torch.arange(2)
-    for _ in range(num_steps):
-        obs = torch.randn(2, 1, generator=gen)
-        replay.add(rows, obs, torch.rand(2, 2, generator=gen) * 2 - 1, torch.rand(2, generator=gen),
-                   torch.ones(2, dtype=torch.bool), torch.zeros(2, dtype=torch.bool), obs.clone(),
-                   torch.rand(2, generator=gen) > 0.5)
-    return replay
-
-
-def snapshot(module: nn.Module) -> list[torch.Tensor]:
-    return [p.detach().clone() for p in module.parameters()]
-
-
-def same(module: nn.Module, snap: list[torch.Tensor]) -> bool:
-    return all(torch.equal(p, s) for p, s in zip(module.parameters(), snap))
 
 
 def test_ppo_ratio_is_one_before_first_update():

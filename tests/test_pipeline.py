@@ -67,6 +67,24 @@ def test_clip_bc_stops_at_threshold(tmp_path):
     assert meta["bc_success"] == successes[-1]
 
 
+def test_clip_bc_rolls_back_when_success_overshoots_the_ceiling(tmp_path):
+    overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 3000, "pretrain.eval_every": 400,
+                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.55, "pretrain.clip_ceiling": 0.65}
+    cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
+    summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    steps = [r["bc_step"] for r in rows]
+    # 0.3 and 0.5 are below the threshold, 0.8 at step 1200 overshoots: each rollback returns to step 800 and
+    # halves the evaluation interval.
+    assert steps[:3] == [400, 800, 1200] and summary["bc_rollbacks"] >= 1
+    assert steps[3:] == [800 + 400 // 2**k for k in range(1, summary["bc_rollbacks"] + 1)][: len(steps) - 3]
+    assert summary["clipped"] and summary["bc_overshoot"] == (summary["bc_success"] > 0.65)
+    if summary["bc_rollbacks"] < cfg.pretrain.clip_rollbacks:
+        assert 0.55 <= summary["bc_success"] <= 0.65
+    meta, _ = load_checkpoint(tmp_path)
+    assert meta["bc_success"] == summary["bc_success"] and meta["bc_steps"] == summary["bc_steps"]
+
+
 def _comparable(rows):
     return [{k: v for k, v in r.items() if k != "time_s" and not k.startswith("time/")} for r in rows]
 

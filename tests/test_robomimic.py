@@ -118,3 +118,17 @@ def test_a_file_from_another_environment_is_refused(tmp_path) -> None:
     env_args = copy.deepcopy(default_env_args("can"))
     with pytest.raises(OGPOError, match="PickPlaceCan.*lift"):
         get_task("lift").in_env(env_args)
+
+
+def test_scripted_demos_are_written_as_robomimic_hdf5_and_read_back(tmp_path) -> None:
+    from ogpo.cli import main
+
+    assert main(["demos", "--task", "lift", "--episodes", "2", "--out", str(tmp_path / "lift.hdf5")]) == 0
+    task = get_task("lift")
+    demos = read_demos(tmp_path / "lift.hdf5", task)
+    again = task.expert(2, 0)
+    np.testing.assert_array_equal(demos.observations, again.observations)
+    np.testing.assert_array_equal(demos.actions, again.actions)
+    np.testing.assert_array_equal(demos.rewards, again.rewards)
+    np.testing.assert_array_equal(demos.sim_states, again.sim_states)
+    assert demos.success.all() and demos.env_meta == default_env_args("lift")

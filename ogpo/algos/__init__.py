@@ -1,23 +1,57 @@
 """Fine-tuning methods, one file each, all on the shared core in `algos/base.py`."""
 
+from dataclasses import dataclass
+
 from ogpo import OGPOError
+from ogpo.algos.awr import AWR
 from ogpo.algos.base import Algorithm, NonFiniteLossError
+from ogpo.algos.bptt import BPTT
+from ogpo.algos.dsrl import DSRL
+from ogpo.algos.expo import EXPO
+from ogpo.algos.fpo import FPO
 from ogpo.algos.ogpo import OGPO
+from ogpo.algos.qc import QC
 from ogpo.config import RunConfig
 from ogpo.policies import GenerativePolicy
 
-# --algo name -> (class, one-line description). ogpo+ and ogpo+ca are OGPO with the switches in config.ALGO_PRESETS.
-ALGORITHMS: dict[str, tuple[type[Algorithm], str]] = {
-    "ogpo": (OGPO, "PPO in the denoising MDP, off-policy critic ensemble as terminal reward, group-mean baseline"),
-    "ogpo+": (OGPO, "OGPO plus a flow-matching cloning loss on transitions of successful episodes"),
-    "ogpo+ca": (OGPO, "OGPO+ with sign-consensus (conservative) advantages across the critic ensemble"),
+
+@dataclass(frozen=True)
+class AlgoInfo:
+    cls: type[Algorithm]
+    description: str
+    """One line for `ogpo algos`."""
+    policies: tuple[str, ...] = ("flow",)
+    """Generative policy kinds (`policy.kind`) the method accepts."""
+
+
+# --algo name -> method. ogpo+ and ogpo+ca are OGPO with the switches in config.ALGO_PRESETS.
+ALGORITHMS: dict[str, AlgoInfo] = {
+    "ogpo": AlgoInfo(OGPO, "PPO in the denoising MDP, off-policy critic ensemble as terminal reward, group-mean baseline",
+                     ("flow", "diffusion")),
+    "ogpo+": AlgoInfo(OGPO, "OGPO plus the policy's own cloning loss on transitions of successful episodes",
+                      ("flow", "diffusion")),
+    "ogpo+ca": AlgoInfo(OGPO, "OGPO+ with sign-consensus (conservative) advantages across the critic ensemble",
+                        ("flow", "diffusion")),
+    "awr": AlgoInfo(AWR, "OGPO+ with advantage-weighted flow matching (awr.variant) as extraction; paper: below PPO"),
+    "fpo": AlgoInfo(FPO, "OGPO+ with FPO's flow-matching-loss ratio in the clipped surrogate; paper: below PPO"),
+    "bptt": AlgoInfo(BPTT, "maximise Q by backprop through the denoising chain; paper: fails, gradients explode/vanish",
+                     ("flow", "diffusion")),
+    "qc": AlgoInfo(QC, "Q-chunking: BC flow on all replay, act and bootstrap by best-of-N under Q; paper: collapses "
+                       "onto one mode and plateaus", ("flow", "diffusion")),
+    "dsrl": AlgoInfo(DSRL, "DSRL-NA: frozen GCP steered by a SAC policy over its initial noise; paper: cannot leave "
+                           "the base policy's support", ("flow", "diffusion")),
+    "expo": AlgoInfo(EXPO, "EXPO: BC base plus a bounded SAC edit, act by argmax Q over base and edited samples; "
+                           "paper: expands the support only a little", ("flow", "diffusion")),
 }
 
 
 def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu") -> Algorithm:
-    if cfg.train.algo not in ALGORITHMS:
-        raise OGPOError(f"unknown algorithm {cfg.train.algo!r}; choose one of {', '.join(ALGORITHMS)} (see `ogpo algos`)")
-    return ALGORITHMS[cfg.train.algo][0](policy, cfg, device)
+    name, kind = cfg.train.algo, cfg.policy.kind
+    if name not in ALGORITHMS:
+        raise OGPOError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)} (see `ogpo algos`)")
+    if kind not in ALGORITHMS[name].policies:
+        raise OGPOError(f"--algo {name} does not take a {kind} policy; it accepts {', '.join(ALGORITHMS[name].policies)}")
+    return ALGORITHMS[name].cls(policy, cfg, device)
 
 
-__all__ = ["ALGORITHMS", "Algorithm", "NonFiniteLossError", "OGPO", "make_algorithm"]
+__all__ = ["ALGORITHMS", "AlgoInfo", "Algorithm", "NonFiniteLossError", "OGPO", "make_algorithm"]

@@ -42,7 +42,14 @@ def concat_batches(a: SequenceBatch, b: SequenceBatch) -> SequenceBatch:
 
 
 class Algorithm:
-    """Base of every method: `act`, `update`, `state_dict`, `load_state_dict`."""
+    """Base of every method: `act`, `update`, `state_dict`, `load_state_dict`.
+
+    An Algorithm also acts like a `GenerativePolicy` for evaluation (`sample`, `horizon`), so methods that do
+    not act with their EMA policy alone (best-of-N, noise or edit policies) are evaluated as they act.
+    """
+
+    acts_with_policy_target = True
+    """`act` is the EMA policy's sampler, so a checkpoint's `policy_target` alone reproduces the acting policy."""
 
     def __init__(self, policy: GenerativePolicy, cfg: RunConfig, device: torch.device | str = "cpu"):
         self.cfg, self.device = cfg, torch.device(device)
@@ -58,9 +65,22 @@ class Algorithm:
         self.actor_updates = 0
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde") -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
         """Normalised obs [n, O] -> normalised action chunks [n, D] from the EMA (old) policy."""
-        return self.policy_target.sample(obs, mode)
+        return self.policy_target.sample(obs, mode, generator)
+
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+        return self.act(obs, mode, generator)
+
+    @property
+    def horizon(self) -> int:
+        return self.policy.horizon
+
+    def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
+        """Target-critic values [M', B] of the next action chunk and how to combine the heads (no autograd)."""
+        c = self.cfg.critic
+        next_actions = self.policy_target.sample(next_obs, c.target_sample_mode)
+        return self.critic_target(next_obs, next_actions), c.target_aggregation
 
     def sample_critic_batch(self, replay: ReplayBuffer) -> SequenceBatch:
         """Replay batch; with `critic_on_success` (OGPO+) half of it comes from the success buffer once it has data."""
@@ -75,9 +95,8 @@ class Algorithm:
         c = self.cfg.critic
         batch = self.sample_critic_batch(replay)
         with torch.no_grad():
-            next_actions = self.policy_target.sample(batch.next_obs, c.target_sample_mode)
-            target = td_target(batch.reward_sum, batch.bootstrap, self.critic_target(batch.next_obs, next_actions),
-                               c.target_aggregation)
+            next_q, how = self.target_next_q(batch.next_obs)
+            target = td_target(batch.reward_sum, batch.bootstrap, next_q, how)
         q = self.critic(batch.obs, batch.actions)  # [M, B]
         loss = critic_loss(q, target)
         check_finite("critic loss", loss)

@@ -24,10 +24,10 @@ from typing import Any, Callable, Iterator, Protocol
 
 import gymnasium
 import numpy as np
-from tqdm import tqdm
 
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import Task, episode_seed, register
+from ogpo.envs.experts import rollout_demos
+from ogpo.envs.registry import Task, register
 
 DEFAULT_NOISE_STD = 0.1
 """Std of the Gaussian noise added to every oracle action before clipping to [-1, 1].
@@ -312,43 +312,16 @@ def _make_env(spec: _Spec) -> gymnasium.Env:
 def oracle_demos(name: str, num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
     """Roll OGBench's oracle on task `name` for `num_episodes` episodes with Gaussian action noise.
 
-    Episode e is reset with `episode_seed(seed, 0, e)` and draws its noise from the same seed, so it does not
-    depend on how many episodes are requested. Each step records the observation it was taken from, the executed
-    (noisy, clipped) action and the task reward; an episode stops at success or the task's step limit.
+    Recording conventions (seeds, noise, what each step records): `ogpo.envs.experts.rollout_demos`; an episode
+    stops at success or the task's step limit.
     """
     spec = _TASKS[name]
     env = _make_env(spec)
     pilot = spec.pilot(env)
-    observations, actions, rewards, episode_ends, successes = [], [], [], [], []
-    try:
-        for episode in tqdm(range(num_episodes), desc=f"{name} oracle", disable=num_episodes <= 20):
-            reset_seed = episode_seed(seed, 0, episode)
-            noise = np.random.default_rng(reset_seed)
-            obs, info = env.reset(seed=reset_seed)
-            pilot.reset(obs, info, reset_seed)
-            success = False
-            for _ in range(spec.max_episode_steps):
-                action = pilot.act(obs, info) + noise.normal(0.0, noise_std, spec.act_dim)
-                # Cast before stepping so the recorded action is bit-for-bit the executed one.
-                action = np.clip(action, -1.0, 1.0).astype(np.float32)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                observations.append(obs)
-                actions.append(action)
-                rewards.append(reward)
-                success |= info["success"]
-                obs = next_obs
-                if terminated or truncated:
-                    break
-            episode_ends.append(len(observations))
-            successes.append(success)
-    finally:
-        env.close()
-    return DemoSet(
-        np.stack(observations), np.stack(actions), np.asarray(rewards), np.asarray(episode_ends),
-        np.asarray(successes),
-        source=f"{name} OGBench oracle demonstrations ({num_episodes} episodes, seed {seed}, noise std {noise_std})",
+    return rollout_demos(
+        env, pilot.reset, pilot.act, num_episodes, seed, noise_std, spec.max_episode_steps, (-1.0, 1.0),
+        f"{name} OGBench oracle demonstrations ({num_episodes} episodes, seed {seed}, noise std {noise_std})",
     )
-
 
 for _name, _spec in _TASKS.items():
     register(Task(

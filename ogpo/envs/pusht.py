@@ -27,10 +27,10 @@ from typing import Any
 
 import gymnasium
 import numpy as np
-from tqdm import tqdm
 
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import Task, episode_seed, register
+from ogpo.envs.experts import rollout_demos
+from ogpo.envs.registry import Task, register
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
 ARENA = 512.0
@@ -302,42 +302,15 @@ class _PushPlanner:
 def scripted_demos(num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
     """Roll the scripted push planner for `num_episodes` episodes with Gaussian action noise (pixels).
 
-    Episode e is reset with `episode_seed(seed, 0, e)` and draws its noise from the same seed, so it does not
-    depend on how many episodes are requested. Each step records the observation it was taken from, the executed
-    (noisy, clipped) action and the task reward; an episode stops at success or the 300-step limit.
+    Recording conventions: `ogpo.envs.experts.rollout_demos`; an episode stops at success or the 300-step limit.
     """
     env = _make_env()
     planner = _PushPlanner(env)
-    observations, actions, rewards, episode_ends, successes = [], [], [], [], []
-    try:
-        for episode in tqdm(range(num_episodes), desc="pusht planner", disable=num_episodes <= 20):
-            reset_seed = episode_seed(seed, 0, episode)
-            noise = np.random.default_rng(reset_seed)
-            obs, _ = env.reset(seed=reset_seed)
-            planner.reset()
-            success = False
-            for _ in range(MAX_EPISODE_STEPS):
-                action = planner.act() + noise.normal(0.0, noise_std, ACT_DIM)
-                # Cast before stepping so the recorded action is bit-for-bit the executed one.
-                action = np.clip(action, 0.0, ARENA).astype(np.float32)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                observations.append(obs)
-                actions.append(action)
-                rewards.append(reward)
-                success |= info["success"]
-                obs = next_obs
-                if terminated or truncated:
-                    break
-            episode_ends.append(len(observations))
-            successes.append(success)
-    finally:
-        env.close()
-    return DemoSet(
-        np.stack(observations), np.stack(actions), np.asarray(rewards), np.asarray(episode_ends),
-        np.asarray(successes),
-        source=f"pusht scripted push planner ({num_episodes} episodes, seed {seed}, noise std {noise_std} px)",
+    return rollout_demos(
+        env, lambda obs, info, seed: planner.reset(), lambda obs, info: planner.act(), num_episodes, seed,
+        noise_std, MAX_EPISODE_STEPS, (0.0, ARENA),
+        f"pusht scripted push planner ({num_episodes} episodes, seed {seed}, noise std {noise_std} px)",
     )
-
 
 register(Task(
     name="pusht",

@@ -197,4 +197,8 @@ for _name, _spec in _TASKS.items():
         datasets=(_spec.dataset, _spec.dataset.replace("_v15", "_v141"), _spec.dataset.replace("_v15", "")),
         env_workers=True,
         with_env_meta=_task_from_env_meta,
+        demo_file="demos.hdf5",
+        # Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps;
+        # lift's BC success also jumps by 0.4 within 100 steps, hence the frequent checks.
+        defaults={"cpu": {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25}},
     ))

@@ -38,11 +38,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from ogpo import OGPOError
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import episode_seed, get_task
+from ogpo.envs.experts import rollout_demos
+from ogpo.envs.registry import get_task
 
 DEFAULT_NOISE_STD = 0.1
 """Std of the Gaussian noise added to every action dimension (the action range is [-1, 1]); see the table above."""
@@ -397,47 +397,18 @@ EXPERTS: dict[str, type[PickPlaceExpert]] = {"lift": LiftExpert, "can": CanExper
 def expert_demos(name: str, num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
     """Roll the scripted expert of task `name` (lift, can or square) with Gaussian action noise.
 
-    Episode e is reset with `episode_seed(seed, 0, e)` and draws its noise from the same seed, so it does not
-    depend on how many episodes are requested. Each step records the observation and MuJoCo state it was taken
-    from, the executed (noisy, clipped, float32) action and the task reward; an episode stops at success or the
-    task's step limit.
+    Recording conventions (seeds, noise, what each step records): `ogpo.envs.experts.rollout_demos`, here with
+    the MuJoCo state of every step; an episode stops at success or the task's step limit.
     """
     if name not in EXPERTS:
         raise OGPOError(f"no scripted robosuite expert for task {name!r}; there are experts for {', '.join(EXPERTS)}")
     task = get_task(name)
     env = task.make_env()
     expert = EXPERTS[name](env.sim_env)
-    observations, actions, rewards, states, episode_ends, successes = [], [], [], [], [], []
-    try:
-        for episode in tqdm(range(num_episodes), desc=f"{name} expert", disable=num_episodes <= 20):
-            reset_seed = episode_seed(seed, 0, episode)
-            noise = np.random.default_rng(reset_seed)
-            obs, _ = env.reset(seed=reset_seed)
-            expert.reset()
-            success = False
-            for _ in range(task.max_episode_steps):
-                state = env.sim_state()
-                action = expert.act() + noise.normal(0.0, noise_std, task.act_dim)
-                # Cast before stepping so the recorded action is bit-for-bit the executed one.
-                action = np.clip(action, -1.0, 1.0).astype(np.float32)
-                next_obs, reward, terminated, truncated, info = env.step(action)
-                observations.append(obs)
-                actions.append(action)
-                rewards.append(reward)
-                states.append(state)
-                success |= info["success"]
-                obs = next_obs
-                if terminated or truncated:
-                    break
-            episode_ends.append(len(observations))
-            successes.append(success)
-    finally:
-        env.close()
-    return DemoSet(
-        np.stack(observations), np.stack(actions), np.asarray(rewards), np.asarray(episode_ends),
-        np.asarray(successes),
-        source=(f"{name} robosuite scripted expert demonstrations ({num_episodes} episodes, seed {seed}, "
-                f"noise std {noise_std})"),
-        env_meta=env.env_args,
-        sim_states=np.stack(states),
+    return rollout_demos(
+        env, lambda obs, info, seed: expert.reset(), lambda obs, info: expert.act(), num_episodes, seed, noise_std,
+        task.max_episode_steps, (-1.0, 1.0),
+        (f"{name} robosuite scripted expert demonstrations ({num_episodes} episodes, seed {seed}, "
+         f"noise std {noise_std})"),
+        sim_state=env.sim_state, env_meta=env.env_args,
     )

@@ -3,9 +3,10 @@
 from ogpo import OGPOError
 from ogpo.config import PolicyConfig
 from ogpo.policies.base import Chain, GenerativePolicy
+from ogpo.policies.diffusion import DiffusionPolicy
 from ogpo.policies.flow import FlowPolicy
 
-POLICIES = {"flow": FlowPolicy}
+POLICIES = {"flow": FlowPolicy, "diffusion": DiffusionPolicy}
 
 
 def make_policy(obs_dim: int, act_dim: int, cfg: PolicyConfig) -> GenerativePolicy:
@@ -14,4 +15,4 @@ def make_policy(obs_dim: int, act_dim: int, cfg: PolicyConfig) -> GenerativePoli
     return POLICIES[cfg.kind](obs_dim, act_dim, cfg)
 
 
-__all__ = ["Chain", "GenerativePolicy", "FlowPolicy", "make_policy"]
+__all__ = ["Chain", "DiffusionPolicy", "FlowPolicy", "GenerativePolicy", "make_policy"]

@@ -52,10 +52,86 @@ class GenerativePolicy(nn.Module):
         """Log-prob [B, G] of stored latents [B, G, K+1, D] under this policy, all K steps in one batched pass."""
         raise NotImplementedError
 
+    def denoise(self, obs: Tensor, noise: Tensor, mode: str = "ode", generator: torch.Generator | None = None) -> Tensor:
+        """Final action chunks [B, D] in [-1, 1] from given initial noise [B, D], with autograd (the chain is a
+        differentiable function of the parameters and the noise: BPTT backpropagates through it, DSRL picks it)."""
+        raise NotImplementedError
+
     @torch.no_grad()
     def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
         """One action chunk per observation: [B, D] in [-1, 1]."""
         return self.sample_chain(obs, 1, mode, generator, with_log_prob=False).actions[:, 0]
+
+
+class GaussianChainPolicy(GenerativePolicy):
+    """A GCP whose every denoising step is a diagonal Gaussian: x_{k+1} ~ N(step_mean(x_k, k), step_std[k]^2 I)
+    (SDE mode), or x_{k+1} = step_mean(x_k, k) (ODE mode). Flow and diffusion differ only in `step_mean` and
+    `step_std`; sampling, the batched chain log-prob and differentiable denoising are shared here.
+
+    Subclasses set `cfg` (noise_clip, normalize_log_prob), `num_steps`, a `step_std` buffer [K], and implement
+    `step_mean(x, k, obs, stochastic)` where k is an int or a [K] index matching x's second-to-last dim.
+    """
+
+    step_std: Tensor
+
+    def step_mean(self, x: Tensor, k: Tensor | int, obs: Tensor, stochastic: bool) -> Tensor:
+        raise NotImplementedError
+
+    def check_log_prob_defined(self) -> None:
+        """Raise where the configuration makes some step deterministic, so chain log-probs do not exist."""
+
+    def _normalise(self, log_prob: Tensor) -> Tensor:
+        return log_prob / (self.num_steps * self.chunk_dim) if self.cfg.normalize_log_prob else log_prob
+
+    def _step_noise(self, shape, device, generator: torch.Generator | None) -> Tensor:
+        noise = torch.randn(shape, device=device, generator=generator)
+        if self.cfg.noise_clip > 0:
+            noise = noise.clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
+        return noise
+
+    @staticmethod
+    def _check_mode(mode: str) -> None:
+        if mode not in ("sde", "ode"):
+            raise ValueError(f"sampling mode must be 'sde' or 'ode', got {mode!r}")
+
+    @torch.no_grad()
+    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
+                     with_log_prob: bool = True) -> Chain:
+        self._check_mode(mode)
+        if with_log_prob and mode == "sde":
+            self.check_log_prob_defined()
+        batch = obs.shape[0]
+        shape = (batch, group_size, self.chunk_dim)
+        latents = obs.new_empty(batch, group_size, self.num_steps + 1, self.chunk_dim)
+        latents[:, :, 0] = torch.randn(shape, device=obs.device, generator=generator)
+        obs_b = obs[:, None, :]  # [B, 1, O] broadcast over the group
+        log_prob = obs.new_zeros(batch, group_size)
+        for k in range(self.num_steps):
+            mean = self.step_mean(latents[:, :, k], k, obs_b, stochastic=mode == "sde")
+            if mode == "ode":
+                latents[:, :, k + 1] = mean
+                continue
+            std = self.step_std[k]
+            latents[:, :, k + 1] = mean + std * self._step_noise(shape, obs.device, generator)
+            if with_log_prob:
+                log_prob += gaussian_log_prob(latents[:, :, k + 1], mean, std).sum(-1)
+        return Chain(latents, self._normalise(log_prob))
+
+    def denoise(self, obs: Tensor, noise: Tensor, mode: str = "ode", generator: torch.Generator | None = None) -> Tensor:
+        self._check_mode(mode)
+        x = noise
+        for k in range(self.num_steps):
+            x = self.step_mean(x, k, obs, stochastic=mode == "sde")
+            if mode == "sde":
+                x = x + self.step_std[k] * self._step_noise(x.shape, x.device, generator)
+        return x.clamp(-1.0, 1.0)
+
+    def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
+        self.check_log_prob_defined()
+        steps = torch.arange(self.num_steps, device=latents.device)  # [K]
+        mean = self.step_mean(latents[:, :, :-1], steps, obs[:, None, None, :], stochastic=True)  # [B, G, K, D]
+        log_prob = gaussian_log_prob(latents[:, :, 1:], mean, self.step_std[:, None]).sum((-1, -2))
+        return self._normalise(log_prob)
 
 
 def gaussian_log_prob(x: Tensor, mean: Tensor, std: Tensor) -> Tensor:

@@ -24,10 +24,10 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ogpo.config import PolicyConfig
-from ogpo.policies.base import Chain, ConditionalMLP, GenerativePolicy, gaussian_log_prob
+from ogpo.policies.base import ConditionalMLP, GaussianChainPolicy
 
 
-class FlowPolicy(GenerativePolicy):
+class FlowPolicy(GaussianChainPolicy):
     def __init__(self, obs_dim: int, act_dim: int, cfg: PolicyConfig):
         super().__init__()
         self.obs_dim, self.act_dim, self.horizon, self.num_steps = obs_dim, act_dim, cfg.horizon, cfg.denoising_steps
@@ -56,37 +56,3 @@ class FlowPolicy(GenerativePolicy):
         if stochastic:
             mean = mean + self.score_coef[k][..., None] * (t[..., None] * v - x)
         return mean.clamp(-1.0, 1.0) if self.cfg.clip_intermediate else mean
-
-    def _normalise(self, log_prob: Tensor) -> Tensor:
-        return log_prob / (self.num_steps * self.chunk_dim) if self.cfg.normalize_log_prob else log_prob
-
-    @torch.no_grad()
-    def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
-                     with_log_prob: bool = True) -> Chain:
-        if mode not in ("sde", "ode"):
-            raise ValueError(f"sampling mode must be 'sde' or 'ode', got {mode!r}")
-        batch = obs.shape[0]
-        shape = (batch, group_size, self.chunk_dim)
-        latents = obs.new_empty(batch, group_size, self.num_steps + 1, self.chunk_dim)
-        latents[:, :, 0] = torch.randn(shape, device=obs.device, generator=generator)
-        obs_b = obs[:, None, :]  # [B, 1, O] broadcast over the group
-        log_prob = obs.new_zeros(batch, group_size)
-        for k in range(self.num_steps):
-            mean = self.step_mean(latents[:, :, k], k, obs_b, stochastic=mode == "sde")
-            if mode == "ode":
-                latents[:, :, k + 1] = mean
-                continue
-            noise = torch.randn(shape, device=obs.device, generator=generator)
-            if self.cfg.noise_clip > 0:
-                noise = noise.clamp(-self.cfg.noise_clip, self.cfg.noise_clip)
-            std = self.step_std[k]
-            latents[:, :, k + 1] = mean + std * noise
-            if with_log_prob:
-                log_prob += gaussian_log_prob(latents[:, :, k + 1], mean, std).sum(-1)
-        return Chain(latents, self._normalise(log_prob))
-
-    def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
-        steps = torch.arange(self.num_steps, device=latents.device)  # [K]
-        mean = self.step_mean(latents[:, :, :-1], steps, obs[:, None, None, :], stochastic=True)  # [B, G, K, D]
-        log_prob = gaussian_log_prob(latents[:, :, 1:], mean, self.step_std[:, None]).sum((-1, -2))
-        return self._normalise(log_prob)

@@ -11,6 +11,7 @@ import numpy as np
 import torch
 
 from ogpo import OGPOError
+from ogpo.algos import Algorithm, make_algorithm
 from ogpo.config import RunConfig
 from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
@@ -20,9 +21,11 @@ from ogpo.train.checkpoint import load_checkpoint
 
 
 @torch.no_grad()
-def evaluate(task: Task, policy: GenerativePolicy, normalizer: Normalizer, episodes: int, num_envs: int,
+def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Normalizer, episodes: int, num_envs: int,
              seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None) -> dict[str, float]:
-    """Pass `envs` (from `make_eval_envs`) to reuse simulators across evaluations; they are reset to the same seeds."""
+    """`policy` is anything with `sample(obs, mode, generator)` and `horizon`: a GCP, or an Algorithm that acts
+    with more than its GCP. Pass `envs` (from `make_eval_envs`) to reuse simulators; they are reset to the same
+    seeds."""
     owned = envs is None
     envs = envs or make_eval_envs(task, episodes, num_envs, seed)
     num_envs = envs.num_envs
@@ -51,12 +54,11 @@ def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers:
     return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers)
 
 
-def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy, Normalizer, dict]:
+def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy | Algorithm, Normalizer, dict]:
     """Rebuild the policy that acts (EMA target after fine-tuning, the BC net after pretraining) from any
     checkpoint, with its normaliser and metadata; no extra flags needed."""
     meta, _ = load_checkpoint(path, groups=())
     acting = meta.get("acting_policy", "policy")
-    _, states = load_checkpoint(path, groups=(acting,))
     cfg = RunConfig.from_dict(meta["config"])
     task = task_from_metadata(meta["task"])
     if (task.obs_dim, task.act_dim) != (meta["task"]["obs_dim"], meta["task"]["act_dim"]):
@@ -64,5 +66,14 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
                         f"{meta['task']['obs_dim']}/{meta['task']['act_dim']}, the registered task now has "
                         f"{task.obs_dim}/{task.act_dim}")
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    normalizer = Normalizer.from_dict(meta["normalizer"])
+    if acting == "algorithm":  # the method acts with more than its policy (best-of-N under Q, noise/edit policies)
+        algo = make_algorithm(policy, cfg, device)
+        _, states = load_checkpoint(path, groups=tuple(algo.modules()))
+        for name, module in algo.modules().items():
+            module.load_state_dict(states[name])
+            module.eval()
+        return algo, normalizer, meta
+    _, states = load_checkpoint(path, groups=(acting,))
     policy.load_state_dict(states[acting])
-    return policy.eval(), Normalizer.from_dict(meta["normalizer"]), meta
+    return policy.eval(), normalizer, meta

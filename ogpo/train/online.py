@@ -136,12 +136,13 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         add_demos(replay, t.num_envs, demos, normalizer, device)
 
     meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
-                 "task": task_metadata(task), "acting_policy": "policy_target"}
+                 "task": task_metadata(task),
+                 "acting_policy": "policy_target" if algo.acts_with_policy_target else "algorithm"}
 
     eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
 
     def run_eval() -> dict:
-        result = evaluate(task, algo.policy_target, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
+        result = evaluate(task, algo.policy_target if algo.acts_with_policy_target else algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
                           device, eval_envs)
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)

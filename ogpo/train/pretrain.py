@@ -1,12 +1,16 @@
 """Behaviour cloning with clip-BC: train the generative loss on demonstrations and stop as soon as the
-evaluated success reaches `pretrain.clip_threshold`, so fine-tuning starts from a weak policy as in the paper."""
+evaluated success reaches `pretrain.clip_threshold`, so fine-tuning starts from a weak policy as in the paper
+(at most 50% success). Success can jump past the ceiling between two evaluations (lift: 0.24 -> 0.64 in 100
+steps); then training resumes from the previous evaluation with evaluations twice as frequent, up to
+`clip_rollbacks` times."""
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 
 import torch
-from tqdm import trange
+from tqdm import tqdm
 
 from ogpo.algos.base import check_finite
 from ogpo.config import RunConfig
@@ -39,10 +43,12 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
             "demos": {"source": demos.source, "episodes": demos.num_episodes, "steps": len(demos.observations)},
             "acting_policy": "policy"}
     eval_envs = make_eval_envs(task, p.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
-    summary = {"bc_steps": 0, "bc_success": None, "clipped": False}
-    running_loss = 0.0
-    bar = trange(p.max_steps, desc=f"BC {task.name}", disable=not progress, mininterval=2)
-    for step in bar:
+    summary = {"bc_steps": 0, "bc_success": None, "clipped": False, "bc_overshoot": False, "bc_rollbacks": 0}
+    running_loss, done, interval, since_eval = 0.0, 0, p.eval_every, 0
+    # (step, policy state, optimiser state) at the last evaluation below the clip threshold, or the start
+    previous = (0, copy.deepcopy(policy.state_dict()), copy.deepcopy(optimizer.state_dict()))
+    bar = tqdm(total=p.max_steps, desc=f"BC {task.name}", disable=not progress, mininterval=2)
+    while done < p.max_steps:
         index = torch.randint(len(obs), (p.batch_size,), device=device)
         loss = policy.bc_loss(obs[index], chunks[index])
         check_finite("BC loss", loss)
@@ -50,21 +56,35 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
         loss.backward()
         optimizer.step()
         running_loss += loss.item()
-        done = step + 1
-        if done % p.eval_every == 0 or done == p.max_steps:
-            policy.eval()
-            result = evaluate(task, policy, normalizer, p.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device, eval_envs)
-            policy.train()
-            run.log("pretrain", 0, {"bc_step": done, "bc/loss": running_loss / p.eval_every, **result}, step=done)
-            running_loss = 0.0
-            summary.update(bc_steps=done, bc_success=result["eval/success_rate"])
-            bar.set_postfix(loss=f"{loss.item():.3f}", success=f"{result['eval/success_rate']:.2f}")
-            reached = clip and result["eval/success_rate"] >= p.clip_threshold
-            save_checkpoint(run.checkpoints, "bc", {"policy": policy.state_dict()},
-                            {**meta, "bc_steps": done, "bc_success": result["eval/success_rate"]})
-            if reached:
-                summary["clipped"] = True
-                break
+        done, since_eval = done + 1, since_eval + 1
+        bar.update(1)
+        if since_eval < interval and done < p.max_steps:
+            continue
+        policy.eval()
+        result = evaluate(task, policy, normalizer, p.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode, device, eval_envs)
+        policy.train()
+        success = result["eval/success_rate"]
+        run.log("pretrain", 0, {"bc_step": done, "bc/loss": running_loss / since_eval, **result}, step=done)
+        running_loss, since_eval = 0.0, 0
+        bar.set_postfix(loss=f"{loss.item():.3f}", success=f"{success:.2f}")
+        if clip and success > p.clip_ceiling and summary["bc_rollbacks"] < p.clip_rollbacks:
+            # Overshot the weak start between two evaluations: resume from the last one below the threshold
+            # and look twice as often, so the checkpoint lands in [threshold, ceiling].
+            done, policy_state, optimizer_state = previous
+            policy.load_state_dict(policy_state)
+            optimizer.load_state_dict(optimizer_state)
+            interval = max(1, interval // 2)
+            summary["bc_rollbacks"] += 1
+            bar.n = done
+            continue
+        summary.update(bc_steps=done, bc_success=success)
+        save_checkpoint(run.checkpoints, "bc", {"policy": policy.state_dict()},
+                        {**meta, "bc_steps": done, "bc_success": success})
+        if clip and success >= p.clip_threshold:
+            summary.update(clipped=True, bc_overshoot=success > p.clip_ceiling)
+            break
+        previous = (done, copy.deepcopy(policy.state_dict()), copy.deepcopy(optimizer.state_dict()))
+    bar.close()
     eval_envs.close()
     plot_success(run.rows(), run.path / "bc_success_vs_steps.png", "bc_step", f"clip-BC on {task.name}")
     run.close()

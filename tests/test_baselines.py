@@ -1,0 +1,395 @@
+"""The off-policy baselines QC, DSRL (noise aliasing) and EXPO on tiny toy-bimodal configs: updates, exact
+resume through a checkpoint, their acting rules against brute force, and that every option has an effect."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from ogpo.algos import ALGORITHMS, make_algorithm
+from ogpo.algos.sac import TanhGaussian, ensemble_value, score_candidates, select_heads
+from ogpo.buffers import ReplayBuffer
+from ogpo.config import ALGO_PRESETS, build_config
+from ogpo.envs.registry import get_task
+from ogpo.envs.toy import SUCCESS_REWARD, bimodal_expert, bimodal_reward
+from ogpo.policies import make_policy
+from ogpo.train.checkpoint import flatten_state, load_checkpoint, save_checkpoint
+from ogpo.train.online import finetune
+from ogpo.train.pretrain import pretrain
+from helpers import filled_replay, same
+
+BASELINES = ("qc", "dsrl", "expo")
+TINY = {"policy.hidden_dim": 32, "policy.num_layers": 2, "policy.time_embed_dim": 8, "policy.denoising_steps": 4,
+        "critic.hidden_dim": 32, "critic.num_layers": 2, "critic.num_critics": 3, "critic.batch_size": 16,
+        "actor.num_states": 8, "actor.bc_batch_size": 16, "qc.best_of_n": 8, "expo.num_samples": 4,
+        "critic.discount": 0.9}  # toy-bimodal's own discount is 0, which would hide every TD-target option
+
+
+def tiny_algo(name: str, seed: int = 0, kind: str = "flow", **overrides):
+    torch.manual_seed(seed)
+    cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**TINY, "policy.kind": kind, **overrides})
+    return make_algorithm(make_policy(1, 2, cfg.policy), cfg)
+
+
+def params(module: nn.Module) -> list[torch.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def fingerprint(algo) -> torch.Tensor:
+    """Every parameter of every network, flattened, plus actions for fixed states and a fixed generator."""
+    flat = [p.detach().flatten() for m in algo.modules().values() for p in m.parameters()]
+    actions = algo.act(torch.linspace(-1, 1, 6)[:, None], "sde", torch.Generator().manual_seed(7))
+    return torch.cat(flat + [actions.flatten()])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Shared contract
+
+
+def test_registered_with_presets_and_the_papers_verdict():
+    verdicts = {"qc": "one mode", "dsrl": "support", "expo": "support"}
+    for name in BASELINES:
+        info = ALGORITHMS[name]
+        assert verdicts[name] in info.description and info.policies == ("flow", "diffusion")
+        assert ALGO_PRESETS[name] == {"actor.bc_weight": 0.0, "actor.critic_on_success": False}
+        cfg = build_config("cpu", task="toy-bimodal", algo=name)
+        assert cfg.actor.bc_weight == 0.0 and not cfg.actor.critic_on_success
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_updates_are_finite_and_resume_through_a_checkpoint_exactly(name, tmp_path):
+    algo = tiny_algo(name)
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    for _ in range(3):
+        metrics = algo.update(replay)
+        assert metrics and all(torch.isfinite(torch.as_tensor(v)).all() for v in metrics.values()), metrics
+    assert algo.critic_updates == 3 and algo.actor_updates == 3
+    # Save as the online loop does: one group per network, the rest (optimisers, counters) in "algo".
+    state = algo.state_dict()
+    groups = {**{k: state.pop(k) for k in algo.modules()}, "algo": state}
+    save_checkpoint(tmp_path, "1", groups, {})
+    _, states = load_checkpoint(tmp_path)
+    resumed = tiny_algo(name, seed=1)
+    assert not torch.equal(fingerprint(resumed), fingerprint(algo))
+    resumed.load_state_dict({**states["algo"], **{k: states[k] for k in resumed.modules()}})
+    assert torch.equal(fingerprint(resumed), fingerprint(algo))
+    assert (resumed.critic_updates, resumed.actor_updates) == (3, 3)
+    # Continuing both gives bitwise-identical networks (optimiser moments and temperatures included).
+    torch.manual_seed(123)
+    for _ in range(2):
+        algo.update(replay)
+    torch.manual_seed(123)
+    for _ in range(2):
+        resumed.update(replay)
+    assert torch.equal(fingerprint(resumed), fingerprint(algo))
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_diffusion_policy_runs(name):
+    algo = tiny_algo(name, kind="diffusion")
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    metrics = algo.update(replay)
+    assert all(torch.isfinite(torch.as_tensor(v)).all() for v in metrics.values())
+    actions = algo.act(torch.randn(5, 1))
+    assert actions.shape == (5, 2) and actions.abs().max() <= 1
+
+
+@pytest.mark.parametrize("name,key,value", [
+    ("qc", "qc.best_of_n", 1),
+    ("dsrl", "dsrl.noise_action_scale", 0.3), ("dsrl", "dsrl.sac_lr", 3e-3), ("dsrl", "dsrl.init_temperature", 0.1),
+    ("dsrl", "dsrl.target_entropy", 5.0), ("dsrl", "dsrl.num_min_qs", 0), ("dsrl", "dsrl.backup_entropy", False),
+    ("expo", "expo.edit_scale", 0.5), ("expo", "expo.num_samples", 1), ("expo", "expo.sac_lr", 3e-3),
+    ("expo", "expo.init_temperature", 0.1), ("expo", "expo.target_entropy", 5.0), ("expo", "expo.num_min_qs", 0),
+])
+def test_every_option_changes_behaviour(name, key, value):
+    runs = []
+    for overrides in ({}, {key: value}):
+        algo = tiny_algo(name, **overrides)
+        replay = filled_replay(24, capacity=64, random_ends=True)
+        torch.manual_seed(5)
+        for _ in range(3):
+            algo.update(replay)
+        runs.append(fingerprint(algo))
+    assert runs[0].shape != runs[1].shape or not torch.equal(runs[0], runs[1])
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Shared pieces
+
+
+def test_tanh_gaussian_bounds_and_log_prob_against_change_of_variables():
+    torch.manual_seed(0)
+    head = TanhGaussian(3, 2, 16, 2, scale=1.5, init_temperature=0.5)
+    x = torch.randn(4000, 3)
+    action, log_prob = head(x)
+    assert action.abs().max() <= 1.5 and head.alpha.item() == pytest.approx(0.5)
+    # Recompute log N(u) - sum log(1 - tanh(u)^2) from the action itself (atanh), the textbook formula.
+    mean, log_std = head.net(x).chunk(2, -1)
+    u = torch.atanh((action / 1.5).clamp(-1 + 1e-6, 1 - 1e-6))
+    ok = (action / 1.5).abs().max(-1).values < 0.999  # atanh is ill-conditioned at the edge
+    expected = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1) - torch.log(1 - torch.tanh(u) ** 2).sum(-1)
+    torch.testing.assert_close(log_prob[ok], expected[ok], atol=2e-3, rtol=1e-3)
+    deterministic, _ = head(x[:3], deterministic=True)
+    torch.testing.assert_close(deterministic, 1.5 * torch.tanh(mean[:3]))
+
+
+def test_select_heads_takes_min_over_a_random_subset():
+    q = torch.arange(12.0).view(4, 3)  # head m has values 3m .. 3m+2
+    sub, how = select_heads(q, 2, "mean", torch.Generator().manual_seed(0))
+    assert how == "min" and sub.shape == (2, 3) and len({int(r[0]) for r in sub}) == 2
+    assert torch.equal(select_heads(q, 0, "mean")[0], q) and select_heads(q, 0, "mean")[1] == "mean"
+    assert torch.equal(ensemble_value(q, 4, "mean"), q[0])  # all heads when the subset is the whole ensemble
+    draws = {tuple(ensemble_value(q, 2, "mean", torch.Generator().manual_seed(s)).tolist()) for s in range(20)}
+    assert len(draws) > 1  # the subset is redrawn
+
+
+# --------------------------------------------------------------------------------------------------------------
+# QC
+
+
+def test_qc_acts_by_best_of_n_under_the_online_critic():
+    algo = tiny_algo("qc")
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    for _ in range(3):
+        algo.update(replay)  # online and target critics now differ
+    obs = torch.randn(5, 1)
+    actions = algo.act(obs, "sde", torch.Generator().manual_seed(3))
+    n = algo.cfg.qc.best_of_n
+    candidates = algo.policy.sample_chain(obs, n, "sde", torch.Generator().manual_seed(3), with_log_prob=False).actions
+    for b in range(5):
+        with torch.no_grad():
+            scores = [algo.critic(obs[b:b + 1], candidates[b, j:j + 1]).mean().item() for j in range(n)]  # mean agg
+        assert torch.equal(actions[b], candidates[b, max(range(n), key=scores.__getitem__)])
+    with torch.no_grad():  # the ranking differs from the target critic's, so the test tells them apart
+        online = score_candidates(algo.critic, obs, candidates).mean(0)
+        target = score_candidates(algo.critic_target, obs, candidates).mean(0)
+    assert not torch.equal(online, target)
+
+
+def test_qc_td_target_evaluates_the_best_of_n_next_chunk_on_the_target_critic():
+    algo = tiny_algo("qc")
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    algo.update(replay)
+    next_obs = torch.randn(6, 1)
+    torch.manual_seed(9)
+    q, how = algo.target_next_q(next_obs)
+    torch.manual_seed(9)
+    best = algo.best_of_n(next_obs, algo.cfg.critic.target_sample_mode, algo.critic)
+    with torch.no_grad():
+        assert torch.equal(q, algo.critic_target(next_obs, best)) and how == algo.cfg.critic.target_aggregation
+
+
+def test_qc_more_samples_pick_higher_q_and_the_actor_is_cloned_on_replay():
+    algo_1, algo_32 = tiny_algo("qc", **{"qc.best_of_n": 1}), tiny_algo("qc", **{"qc.best_of_n": 32})
+    obs = torch.randn(64, 1)
+    gen = torch.Generator().manual_seed(0)
+    a_1, a_32 = algo_1.act(obs, "sde", gen), algo_32.act(obs, "sde", gen)
+    assert not torch.equal(a_1, a_32)
+    with torch.no_grad():  # same seed -> same networks; best of 32 scores above one sample per state
+        assert algo_32.critic(obs, a_32).mean() > algo_32.critic(obs, a_1).mean()
+    snap = params(algo_1.policy)
+    stats = algo_1.update_actor(filled_replay(24, capacity=64, random_ends=True))
+    assert not same(algo_1.policy, snap) and stats["actor/bc_loss"] > 0
+
+
+# --------------------------------------------------------------------------------------------------------------
+# DSRL
+
+
+def test_dsrl_never_changes_the_base_policy():
+    algo = tiny_algo("dsrl")
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    policy, policy_target = params(algo.policy), params(algo.policy_target)
+    noise_policy, noise_critic = params(algo.noise_policy), params(algo.noise_critic)
+    for _ in range(4):
+        algo.update(replay)
+    assert same(algo.policy, policy) and same(algo.policy_target, policy_target)
+    assert all(p.grad is None for p in algo.policy.parameters())
+    assert not same(algo.noise_policy, noise_policy) and not same(algo.noise_critic, noise_critic)
+
+
+@pytest.mark.parametrize("scale", [0.3, 1.5])
+def test_dsrl_actions_are_the_gcp_of_bounded_noise(scale):
+    algo = tiny_algo("dsrl", **{"dsrl.noise_action_scale": scale})
+    algo.update(filled_replay(24, capacity=64, random_ends=True))
+    obs = torch.randn(64, 1)
+    for mode in ("sde", "ode"):
+        actions = algo.act(obs, mode, torch.Generator().manual_seed(1))
+        with torch.no_grad():
+            noise, _ = algo.noise_policy(obs, mode == "ode", torch.Generator().manual_seed(1))
+            assert noise.abs().max() <= scale
+            assert torch.equal(actions, algo.policy.denoise(obs, noise, "ode"))
+        if mode == "sde":
+            assert noise.abs().max() > 0.5 * scale  # the bound is used, not just respected
+
+
+def test_dsrl_td_target_uses_the_gcp_of_policy_noise_with_a_soft_backup():
+    algo = tiny_algo("dsrl")
+    algo.update(filled_replay(24, capacity=64, random_ends=True))
+    next_obs = torch.randn(6, 1)
+    torch.manual_seed(4)
+    q, how = algo.target_next_q(next_obs)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        noise, log_prob = algo.noise_policy(next_obs)
+        expected = algo.critic_target(next_obs, algo.policy.denoise(next_obs, noise, "ode")) - algo.noise_policy.alpha * log_prob
+        expected, expected_how = select_heads(expected, algo.cfg.dsrl.num_min_qs, "mean")
+    torch.testing.assert_close(q, expected)
+    assert how == expected_how == "min"
+    assert q.shape == (2, 6)
+
+
+def test_dsrl_noise_critic_distils_the_action_critic():
+    algo = tiny_algo("dsrl", **{"critic.lr": 3e-3})
+    obs = torch.randn(64, 1)
+    losses = [algo.distill_noise_critic(obs)["dsrl/noise_critic_loss"].item() for _ in range(60)]
+    assert losses[-1] < 0.2 * losses[0]
+    with torch.no_grad():  # Q_W(s, w) ~ Q_A(s, GCP(s, w)) on fresh noise
+        noise = torch.randn(64, 2).clamp(-1.5, 1.5)
+        gap = algo.noise_critic(obs, noise) - algo.critic(obs, algo.policy.denoise(obs, noise, "ode"))
+        assert gap.abs().mean() < 0.5 * algo.critic(obs, algo.policy.denoise(obs, noise, "ode")).abs().mean() + 0.05
+
+
+def test_dsrl_stays_inside_the_base_policys_support_on_toy_bimodal():
+    """Behaviour: a weak BC start, a critic trained on uniform actions (it sees the optima), yet DSRL's actions
+    remain among the base policy's samples, and no noise in the box reaches a successful action."""
+    torch.manual_seed(0)
+    cfg = build_config("cpu", task="toy-bimodal", algo="dsrl", overrides={
+        "policy.hidden_dim": 64, "policy.num_layers": 2, "critic.hidden_dim": 64, "critic.num_layers": 2,
+        "critic.num_critics": 2, "critic.batch_size": 64})
+    policy = make_policy(1, 2, cfg.policy)
+    demos = torch.as_tensor(bimodal_expert(2000, 0).actions)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
+    for _ in range(600):
+        loss = policy.bc_loss(torch.ones(256, 1), demos[torch.randint(len(demos), (256,))])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    algo = make_algorithm(policy, cfg)
+    replay, rows = ReplayBuffer(16, 1024, 1, 2), torch.arange(16)
+    for _ in range(64):
+        a = torch.rand(16, 2) * 2 - 1
+        r = torch.as_tensor(bimodal_reward(a.numpy()), dtype=torch.float32)
+        replay.add(rows, torch.ones(16, 1), a, r, torch.ones(16, dtype=torch.bool), torch.zeros(16, dtype=torch.bool),
+                   torch.ones(16, 1), r >= SUCCESS_REWARD)
+    for _ in range(100):
+        algo.update(replay)
+    with torch.no_grad():
+        base = policy.sample_chain(torch.ones(1, 1), 4096, "ode", with_log_prob=False).actions[0]
+        acted = torch.cat([algo.act(torch.ones(256, 1), mode) for mode in ("sde", "ode")])
+        box = algo.policy.denoise(torch.ones(20000, 1), (torch.rand(20000, 2) * 2 - 1) * cfg.dsrl.noise_action_scale)
+    optima = torch.tensor([[-0.6, 0.0], [0.6, 0.0]])
+    assert torch.cdist(acted, base).min(1).values.max() < 0.03  # every action sits among base samples
+    assert torch.cdist(optima, base).min(1).values.min() > 0.08  # the optima do not
+    assert bimodal_reward(box.numpy()).max() < SUCCESS_REWARD  # no steering noise can succeed
+
+
+# --------------------------------------------------------------------------------------------------------------
+# EXPO
+
+
+@pytest.mark.parametrize("scale", [0.05, 0.5])
+def test_expo_acts_within_edit_scale_of_a_base_sample_by_argmax_q(scale):
+    algo = tiny_algo("expo", **{"expo.edit_scale": scale})
+    algo.update(filled_replay(24, capacity=64, random_ends=True))
+    obs = torch.randn(16, 1)
+    n = algo.cfg.expo.num_samples
+    for mode in ("sde", "ode"):
+        actions = algo.act(obs, mode, torch.Generator().manual_seed(2))
+        gen = torch.Generator().manual_seed(2)
+        candidates = algo.candidates(algo.policy_target, obs, mode, gen)  # [B, 2N, D], bases first
+        assert candidates.shape == (16, 2 * n, 2)
+        base, edited = candidates[:, :n], candidates[:, n:]
+        assert (edited - base).abs().max() <= scale + 1e-6
+        with torch.no_grad():
+            q = ensemble_value(score_candidates(algo.critic_target, obs, candidates), algo.cfg.expo.num_min_qs,
+                               "mean", gen)
+        assert torch.equal(actions, candidates[torch.arange(16), q.argmax(-1)])
+        assert (actions[:, None] - base).abs().max(-1).values.min(-1).values.max() <= scale + 1e-6
+        if mode == "sde":
+            assert (edited - base).abs().max() > 0.3 * scale  # the edit is used
+
+
+def test_expo_trains_the_base_by_bc_and_the_edit_by_sac():
+    algo = tiny_algo("expo")
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    policy, edit, critic = params(algo.policy), params(algo.edit_policy), params(algo.critic)
+    stats = algo.update_actor(replay)
+    assert not same(algo.policy, policy) and not same(algo.edit_policy, edit)
+    assert same(algo.critic, critic) and all(p.grad is None for p in algo.critic.parameters())
+    assert stats["actor/bc_loss"] > 0 and stats["sac/alpha"].item() == pytest.approx(algo.cfg.expo.init_temperature)
+    alpha = algo.edit_policy.alpha.item()
+    assert alpha != pytest.approx(algo.cfg.expo.init_temperature, abs=1e-6)  # the temperature is tuned
+
+
+def test_expo_td_target_bootstraps_the_selected_next_chunk():
+    algo = tiny_algo("expo")
+    algo.update(filled_replay(24, capacity=64, random_ends=True))
+    next_obs = torch.randn(6, 1)
+    torch.manual_seed(8)
+    q, how = algo.target_next_q(next_obs)
+    torch.manual_seed(8)
+    with torch.no_grad():
+        best = algo.select(next_obs, algo.candidates(algo.policy, next_obs, algo.cfg.critic.target_sample_mode))
+        expected, _ = select_heads(algo.critic_target(next_obs, best), 2, "mean")
+    assert torch.equal(q, expected) and how == "min"
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Through the online loop
+
+
+LOOP_SMALL = {"pretrain.max_steps": 100, "pretrain.eval_every": 100, "pretrain.eval_episodes": 8,
+              "train.env_steps": 192, "train.warmup_env_steps": 48, "train.checkpoint_every": 96,
+              "train.eval_every": 96, "train.eval_episodes": 8, "train.eval_envs": 4, "train.log_every": 48,
+              "train.num_envs": 8, "train.env_workers": 0, "policy.hidden_dim": 32, "policy.num_layers": 2,
+              "critic.hidden_dim": 32, "critic.num_layers": 2, "actor.num_states": 8, "critic.batch_size": 32,
+              "actor.bc_batch_size": 16, "qc.best_of_n": 8, "expo.num_samples": 4}
+
+
+@pytest.fixture(scope="module")
+def bimodal_bc(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bc")
+    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides=LOOP_SMALL)
+    pretrain(cfg, path, get_task("toy-bimodal").expert(200, 0), progress=False)
+    return path
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_online_loop_resumes_exactly(name, tmp_path, bimodal_bc):
+    cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides=LOOP_SMALL)
+    full = finetune(cfg, tmp_path / "full", init_checkpoint=bimodal_bc, progress=False)
+    cut = finetune(cfg, tmp_path / "cut", init_checkpoint=bimodal_bc, progress=False, stop_after_env_steps=96)
+    assert cut["interrupted_at"] < full["env_steps"]
+    assert finetune(None, tmp_path / "cut", resume=True, progress=False)["env_steps"] == full["env_steps"]
+    _, a = load_checkpoint(tmp_path / "full")
+    _, b = load_checkpoint(tmp_path / "cut")
+    algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg)
+    assert set(algo.modules()) <= set(a)  # the extra networks are checkpoint groups of their own
+    for group in [*algo.modules(), "algo"]:
+        flat_a, flat_b = {}, {}
+        flatten_state(a[group], flat_a)
+        flatten_state(b[group], flat_b)
+        assert flat_a.keys() == flat_b.keys() and flat_a
+        for key, value in flat_a.items():
+            assert torch.equal(value, flat_b[key]), f"{group}{key} differs after resume"
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_evaluation_acts_as_the_method_acts(name, tmp_path, bimodal_bc):
+    # Best-of-N, noise and edit policies are part of acting: checkpoints are evaluated through the algorithm.
+    from ogpo.train.evaluate import load_acting_policy
+
+    cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**LOOP_SMALL, "train.env_steps": 96})
+    finetune(cfg, tmp_path, init_checkpoint=bimodal_bc, progress=False)
+    acting, _, meta = load_acting_policy(tmp_path)
+    assert meta["acting_policy"] == "algorithm" and type(acting).__name__ == type(make_algorithm(
+        make_policy(1, 2, cfg.policy), cfg)).__name__
+    _, states = load_checkpoint(tmp_path)
+    reference = make_algorithm(make_policy(1, 2, cfg.policy), cfg)
+    for group, module in reference.modules().items():
+        module.load_state_dict(states[group])
+    obs = torch.randn(16, 1)
+    expected = reference.act(obs, "ode", torch.Generator().manual_seed(3))
+    torch.testing.assert_close(acting.sample(obs, "ode", torch.Generator().manual_seed(3)), expected)
