@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
@@ -14,6 +15,9 @@ from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
 from ogpo.critics import CriticEnsemble, critic_loss, ema_update, td_target
 from ogpo.policies import GenerativePolicy
+
+if TYPE_CHECKING:
+    from ogpo.envs.vector import ChunkSteps
 
 
 class NonFiniteLossError(OGPOError):
@@ -68,6 +72,10 @@ class Algorithm:
     def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
         """Normalised obs [n, O] -> normalised action chunks [n, D] from the EMA (old) policy."""
         return self.policy_target.sample(obs, mode, generator)
+
+    def observe(self, chunk: "ChunkSteps") -> None:
+        """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
+        learn from the replay buffer instead and ignore it. On-policy methods (DPPO) keep their rollouts here."""
 
     def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
         return self.act(obs, mode, generator)

@@ -205,6 +205,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
             timing["sim"] += time.perf_counter() - tick
             add_chunk(replay, chunk, normalizer, device)
+            algo.observe(chunk)
             steps = chunk.num_steps
             timing["steps"] += steps
             state.env_steps += steps
