@@ -125,8 +125,13 @@ def cmd_finetune(args) -> dict:
         raise OGPOError("pass --policy BC_RUN_DIR (from `ogpo pretrain`) or --resume RUN_DIR")
     cfg = finetune_config(args, args.policy)
     run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-{cfg.train.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
+    from ogpo.algos import ALGORITHMS
+
+    # Demonstrations are read when they go into the replay buffer, or when the method pretrains its critic offline
+    # on them (calql, wsrl); by default the BC run's own demonstration file.
+    offline_critic = getattr(ALGORITHMS[cfg.train.algo].cls, "offline_critic_pretraining", False)
     demos = None
-    if cfg.train.demos_in_buffer:
+    if cfg.train.demos_in_buffer or offline_critic:
         from ogpo.data import read_demos
         from ogpo.envs.registry import get_task
 
@@ -218,7 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--algo", help="ogpo | ogpo+ | ogpo+ca (default ogpo+)")
     p.add_argument("--policy", help="BC run directory or checkpoint")
     p.add_argument("--resume", help="run directory to continue from its latest checkpoint")
-    p.add_argument("--demos", help="demonstrations for train.demos_in_buffer")
+    p.add_argument("--demos", help="demonstrations for train.demos_in_buffer and for the offline critic pretraining "
+                   "of calql and wsrl; default: the BC run's demonstration file (<policy>/<task demo_file>)")
     p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
     p.add_argument("--run-dir")
     p.add_argument("--task")

@@ -257,6 +257,70 @@ class EXPOConfig:
 
 
 @dataclass
+class DPPOConfig:
+    rollout_steps: int = 400
+    """Action chunks per env (on average) collected with the current policy per PPO iteration (DPPO Square: 400)."""
+    epochs: int = 10
+    """PPO epochs over each rollout (DPPO: 10)."""
+    batch_size: int = 10_000
+    """Chunks per minibatch, each with all its fine-tuned denoising steps; a smaller rollout is one minibatch (DPPO: 10000)."""
+    gamma: float = 0.999
+    """Discount per chunk (one step of the outer MDP) in GAE (DPPO: 0.999)."""
+    gae_lambda: float = 0.95
+    """GAE lambda over chunks (DPPO: 0.95)."""
+    denoising_discount: float = 0.99
+    """A fine-tuned denoising step's advantage is the chunk's times this^(steps after it) (DPPO gamma_denoising; 1: all equal)."""
+    ft_steps: int = 10
+    """Fine-tune the last this many denoising steps; earlier ones run the frozen BC network (DPPO: 10 of 20; all if fewer)."""
+    clip_noisy: float = 1e-3
+    """PPO clip of the earliest (noisiest) fine-tuned denoising step (DPPO clip_ploss_coef_base)."""
+    clip_final: float = 1e-2
+    """PPO clip of the final denoising step (DPPO clip_ploss_coef)."""
+    clip_rate: float = 3.0
+    """Exponential rate of the clip schedule between the two (DPPO clip_ploss_coef_rate; 0: linear)."""
+    actor_lr: float = 1e-5
+    """AdamW learning rate of the fine-tuned policy, constant (DPPO robomimic: 1e-5)."""
+    critic_lr: float = 1e-3
+    """AdamW learning rate of the V(s) critic, constant (DPPO: 1e-3)."""
+    value_hidden_dim: int = 256
+    """Width of the V(s) MLP (DPPO: 256)."""
+    value_num_layers: int = 3
+    """Hidden layers of the V(s) MLP (DPPO: 3)."""
+    critic_warmup_iters: int = 2
+    """First PPO iterations that train only V(s) (DPPO robomimic: 2)."""
+    normalize_advantages: bool = True
+    """Standardise advantages within each minibatch (DPPO norm_adv)."""
+    reward_scale: bool = True
+    """Divide rewards by the running std of discounted reward sums, clipped to +-10 (DPPO reward_scale_running)."""
+    target_kl: float = 1.0
+    """End an iteration's epochs once a minibatch's approximate KL exceeds this (DPPO: 1; 0 disables)."""
+    bootstrap_truncated: bool = True
+    """Bootstrap GAE with V(final obs) at time-limit ends; false treats them as terminal, as DPPO's code does."""
+
+
+@dataclass
+class CalQLConfig:
+    critic_pretrain_steps: int = 20_000
+    """Offline Cal-QL critic updates on the demonstrations before fine-tuning, also WSRL's (Cal-QL/WSRL Adroit: 20k)."""
+    alpha: float = 5.0
+    """Weight of the CQL regulariser, offline and (calql) online (Cal-QL cql_min_q_weight: 5)."""
+    num_actions: int = 10
+    """Chunks per state of each kind in the regulariser: uniform, pi(s), pi(s') (Cal-QL cql_n_actions: 10)."""
+    temperature: float = 1.0
+    """Temperature of the regulariser's logsumexp (Cal-QL cql_temp: 1)."""
+    calibrated: bool = True
+    """Lower-bound the pushed-down policy Q-values by the Monte-Carlo return-to-go (Cal-QL); false: plain CQL."""
+    mixing_ratio: float = 0.5
+    """Fraction of each online calql critic batch drawn from the demonstrations (Cal-QL mixing_ratio: 0.5)."""
+
+
+@dataclass
+class WSRLConfig:
+    utd: int = 4
+    """Critic updates per update call, then one actor update: critic UTD = train.utd * this (WSRL --utd 4)."""
+
+
+@dataclass
 class RunConfig:
     preset: str = "paper"
     """Preset the run started from (cpu or paper)."""
@@ -271,6 +335,9 @@ class RunConfig:
     qc: QCConfig = field(default_factory=QCConfig)
     dsrl: DSRLConfig = field(default_factory=DSRLConfig)
     expo: EXPOConfig = field(default_factory=EXPOConfig)
+    dppo: DPPOConfig = field(default_factory=DPPOConfig)
+    calql: CalQLConfig = field(default_factory=CalQLConfig)
+    wsrl: WSRLConfig = field(default_factory=WSRLConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -283,7 +350,8 @@ class RunConfig:
         return cfg
 
 
-SECTIONS = ("train", "policy", "critic", "actor", "pretrain", "awr", "fpo", "bptt", "qc", "dsrl", "expo")
+SECTIONS = ("train", "policy", "critic", "actor", "pretrain", "awr", "fpo", "bptt", "qc", "dsrl", "expo", "dppo",
+            "calql", "wsrl")
 METHOD_SECTIONS = SECTIONS[5:]
 """Sections that only one method reads (shown in `ogpo finetune --help` under that method's name)."""
 
@@ -317,6 +385,19 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
     "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
     "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
     "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    # On-policy DPPO: no replay learning or success BC; update is called at least once per chunk from the first
+    # step (it returns {} until its rollout is full), so the loop's warm-up and UTD credit must not hold it back.
+    "dppo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "train.utd": 1.0, "train.warmup_env_steps": 0},
+    # Offline-to-online critic recipes under the OGPO+ actor (vanilla advantages; OGPO+CA differs in the advantage).
+    # Both pretrain the critic offline with Cal-QL; calql keeps the demos in its critic batches, wsrl drops them
+    # and warms up for WSRL's 5000 env steps before updating. CPU-sized regulariser and pretraining (the calql
+    # defaults are Cal-QL's 10 chunks and 20k steps: a cpu-preset critic update costs ~25x an OGPO one on this CPU
+    # at 10, ~5x at 2); with the paper preset on a GPU pass --calql.num_actions 10 --calql.critic_pretrain_steps 20000.
+    "calql": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True,
+              "train.demos_in_buffer": True, "calql.num_actions": 2, "calql.critic_pretrain_steps": 2000},
+    "wsrl": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True,
+             "train.demos_in_buffer": False, "train.warmup_env_steps": 5000, "calql.num_actions": 2,
+             "calql.critic_pretrain_steps": 2000},
 }
 
 CHOICES: dict[str, tuple[str, ...]] = {

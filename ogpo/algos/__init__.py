@@ -6,11 +6,14 @@ from ogpo import OGPOError
 from ogpo.algos.awr import AWR
 from ogpo.algos.base import Algorithm, NonFiniteLossError
 from ogpo.algos.bptt import BPTT
+from ogpo.algos.calql import CalQL
+from ogpo.algos.dppo import DPPO
 from ogpo.algos.dsrl import DSRL
 from ogpo.algos.expo import EXPO
 from ogpo.algos.fpo import FPO
 from ogpo.algos.ogpo import OGPO
 from ogpo.algos.qc import QC
+from ogpo.algos.wsrl import WSRL
 from ogpo.config import RunConfig
 from ogpo.policies import GenerativePolicy
 
@@ -42,6 +45,15 @@ ALGORITHMS: dict[str, AlgoInfo] = {
                            "the base policy's support", ("flow", "diffusion")),
     "expo": AlgoInfo(EXPO, "EXPO: BC base plus a bounded SAC edit, act by argmax Q over base and edited samples; "
                            "paper: expands the support only a little", ("flow", "diffusion")),
+    "dppo": AlgoInfo(DPPO, "DPPO: on-policy PPO over env x denoising steps, V(s) critic and GAE; paper: needs fresh "
+                           "rollouts, effective horizon K x T, an order of magnitude more env steps than OGPO+",
+                     ("diffusion", "flow")),
+    "calql": AlgoInfo(CalQL, "OGPO+ on a Cal-QL critic: calibrated-CQL pretraining on the demos, kept online with "
+                             "50/50 demo mixing; paper: falls short at the offline-to-online transition",
+                      ("flow", "diffusion")),
+    "wsrl": AlgoInfo(WSRL, "OGPO+ on a WSRL critic: Cal-QL pretraining, frozen warm-up, high-UTD TD without "
+                           "offline data; paper: falls short at the offline-to-online transition",
+                     ("flow", "diffusion")),
 }
 
 

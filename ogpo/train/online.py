@@ -1,5 +1,7 @@
 """The online fine-tuning loop: act in chunks, store every env step, update after warm-up at the UTD ratio,
-evaluate on a fixed cadence, checkpoint at episode boundaries, and resume exactly.
+evaluate on a fixed cadence, checkpoint at episode boundaries, and resume exactly. Methods that warm-start their
+critic offline (calql, wsrl) first run `train/critic_pretrain.py` on the demonstrations, before the evaluation
+at env step 0; the warm-up then collects with the (frozen) BC policy and leaves that critic as it is.
 
 Checkpoints are taken when every training env sits at an episode boundary: at the checkpoint cadence the envs
 stop starting new episodes, finish their current ones (their steps still count and still train), and the
@@ -29,6 +31,7 @@ from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
+from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import evaluate, make_eval_envs
 from ogpo.train.rundir import RunDir, plot_success
 from ogpo.utils import seed_everything, task_metadata
@@ -119,8 +122,17 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             raise OGPOError(f"the BC checkpoint {init_checkpoint} holds a different network than policy config "
                             f"{cfg.policy}; fine-tune with the checkpoint's own policy settings ({err})") from err
     algo = make_algorithm(policy, cfg, device)
-    rows = t.num_envs + (1 if t.demos_in_buffer else 0)
-    replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
+    rows = t.num_envs + (1 if t.demos_in_buffer else 0)  # the demonstrations, if kept, are the last row
+    if hasattr(algo, "make_replay"):  # a method whose buffer keeps more per step (Cal-QL: Monte-Carlo returns)
+        replay = algo.make_replay(rows, t.buffer_capacity, task.obs_dim, task.act_dim)
+    else:
+        replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
+    offline_critic = getattr(algo, "offline_critic_pretraining", False)  # calql, wsrl: see train/critic_pretrain.py
+    if not resume and offline_critic:
+        if demos is None:
+            raise OGPOError(f"{t.algo} pretrains its critic offline on the demonstrations, but none were given (pass "
+                            f"--demos; default: the BC run's own demonstration file)")
+        demos.check_matches(task.obs_dim, task.act_dim, task.name)
     envs = VecEnv(task, t.num_envs, t.seed, t.env_workers)
     state = LoopState(next_eval=0, next_checkpoint=t.checkpoint_every, next_log=t.log_every)
     if resume:
@@ -157,15 +169,17 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                         {**meta_base, "loop": loop, "envs": envs.state_dict(), "rng": rng_meta,
                          "metric_rows": run.num_rows}, keep=t.keep_checkpoints)
 
+    # Per-metric sums and counts over a log window: some updates report a metric and others not (actor metrics
+    # every `actor_update_every` updates, DPPO's once per rollout), so each is averaged over its own reports.
     sums: dict[str, torch.Tensor] = defaultdict(float)
-    num_updates = 0
+    counts: dict[str, int] = defaultdict(int)
     # Where the wall time of a log window goes (simulator, learner updates), for speed diagnosis.
     timing = {"start": time.perf_counter(), "steps": 0, "sim": 0.0, "update": 0.0}
 
     def log_train() -> None:
-        nonlocal sums, num_updates
+        nonlocal sums, counts
         w = state.window
-        values = {k: v / num_updates for k, v in sums.items()} if num_updates else {}
+        values = {k: v / counts[k] for k, v in sums.items()}
         wall = time.perf_counter() - timing["start"]
         if timing["steps"] and wall > 0:
             values.update({"time/env_steps_per_s": timing["steps"] / wall, "time/sim_fraction": timing["sim"] / wall,
@@ -176,10 +190,12 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         values.update({"train/episodes": state.episodes, "train/updates": algo.critic_updates,
                        "train/success_buffer": replay.num_successful})
         run.log("online", state.env_steps, values, time_offset=state.time_s)
-        sums, num_updates = defaultdict(float), 0
+        sums, counts = defaultdict(float), defaultdict(int)
         state.window = {"episodes": 0, "successes": 0, "return": 0.0}
 
     if not resume:
+        if offline_critic:  # a resumed run's checkpoint already holds the pretrained critic
+            pretrain_critic(algo, demos, normalizer, run, progress=progress)
         run_eval()  # the BC start, at env step 0
         state.next_eval = t.eval_every
     obs_running = envs.start()
@@ -223,7 +239,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                     metrics = algo.update(replay)
                     for k, v in metrics.items():
                         sums[k] = sums[k] + v
-                    num_updates += 1
+                        counts[k] += 1
                 timing["update"] += time.perf_counter() - tick
             if state.env_steps >= state.next_log:
                 log_train()
