@@ -1,0 +1,181 @@
+"""What each method does from the same weak BC start on the toy tasks, at small CPU budgets.
+
+- toy-bimodal: QC's best-of-N acting under Q concentrates on one of the two equally optimal modes.
+- toy-pointmaze: every method is run from ONE shared clip-BC checkpoint with the same budget, and the BC start
+  and each final checkpoint are evaluated by `ogpo.train.evaluate.evaluate` on the same 32 seeded episodes.
+
+Budgets (measured on this CPU, torch threads = 1): POINTMAZE below, 4000 env steps per method (~10 s each;
+DPPO ~1 s). Method-specific overrides: DPPO `dppo.rollout_steps 20, dppo.batch_size 64, dppo.epochs 4` (its
+default 400-chunk rollouts would be a single iteration past the budget); Cal-QL/WSRL
+`calql.critic_pretrain_steps 200` (cpu preset 2000); WSRL's 5000-step frozen warm-up is replaced by the shared
+200-step warm-up (it would be longer than the budget).
+
+Claim asserted ("improves"): final success >= BC success + 4/32 (four more of the 32 same-seed episodes
+succeed, so one or two lucky episodes do not count) and final mean return > BC mean return. DSRL (frozen base):
+final return >= BC return (it cannot fall below its base; measured it improves too).
+
+Measured at this budget (BC start: success 0.375, return -85.0): ogpo+ 0.72 / -72.8, ogpo+ca 0.53 / -79.6,
+awr 0.84 / -66.8, fpo 0.72 / -72.8, dsrl 0.62 / -69.2, calql 0.53 / -75.8, wsrl 0.56 / -77.9 hold the claim.
+Documented expectations that do NOT hold at any budget affordable here (marked xfail(strict=True), so a change
+that makes them pass is noticed):
+- bptt -> 0.0 / -100 (the paper expects BPTT to fail);
+- dppo -> 0.375 / -85.0, unchanged (on-policy, about 12 PPO iterations in 4000 steps; the paper expects it to be
+  an order of magnitude slower);
+- ogpo -> 0.0 / -100, qc -> 0.0 / -100, expo -> 0.0 / -100: the three methods that act on or extract from the
+  critic with no success-buffer cloning collapse on this tiny-critic budget (also at 1200 steps, and at
+  `train.utd 1` with 2000 steps).
+For every method the run must stay finite (no NaN parameters or metrics); BPTT must log finite chain
+gradient norms.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ogpo.config import build_config
+from ogpo.envs.registry import get_task
+from ogpo.envs.toy import MODES, SUCCESS_REWARD, bimodal_reward
+from ogpo.train.checkpoint import load_checkpoint
+from ogpo.train.evaluate import evaluate, load_acting_policy
+from ogpo.train.online import finetune
+from ogpo.train.pretrain import pretrain
+
+# --------------------------------------------------------------------------------------------------------------
+# toy-bimodal: QC concentrates on one mode
+
+BIMODAL = {"pretrain.max_steps": 400, "pretrain.eval_every": 400, "pretrain.eval_episodes": 16,
+           "train.env_steps": 800, "train.warmup_env_steps": 160, "train.checkpoint_every": 100_000,
+           "train.eval_every": 100_000, "train.eval_episodes": 16, "train.eval_envs": 16, "train.env_workers": 0,
+           "policy.hidden_dim": 64, "policy.num_layers": 2, "critic.hidden_dim": 64, "critic.num_layers": 2,
+           "actor.num_states": 16, "actor.group_size": 16}
+
+
+def greedy_bimodal_actions(path, n: int = 2000) -> np.ndarray:
+    acting, normalizer, _ = load_acting_policy(path)
+    chunks = acting.sample(normalizer.obs(np.ones((n, 1))), "ode", torch.Generator().manual_seed(0))
+    return np.asarray(normalizer.actions_to_env(chunks)).reshape(n, -1)[:, :2]
+
+
+def mode_fractions(actions: np.ndarray) -> tuple[float, float]:
+    """Fractions of actions within 0.2 of the left / right optimum."""
+    near = np.linalg.norm(actions[:, None] - MODES, axis=-1) < 0.2
+    return float(near[:, 0].mean()), float(near[:, 1].mean())
+
+
+def test_qc_concentrates_on_one_mode_of_bimodal(tmp_path):
+    """Measured: BC start 47% / 53% of actions left / right of x = 0, 9% / 13% near the left / right optimum;
+    QC after 800 env steps: 0% / 100% near them (value 0.97)."""
+    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides=BIMODAL)
+    pretrain(cfg, tmp_path / "bc", get_task("toy-bimodal").expert(1000, 0), progress=False)
+    finetune(cfg, tmp_path / "qc", init_checkpoint=tmp_path / "bc", progress=False)
+    bc, qc = greedy_bimodal_actions(tmp_path / "bc"), greedy_bimodal_actions(tmp_path / "qc")
+    # The weak, symmetric start: both sides populated, few successes.
+    assert 0.35 < (bc[:, 0] < 0).mean() < 0.65 and (bimodal_reward(bc) >= SUCCESS_REWARD).mean() < 0.25
+    bc_left, bc_right = mode_fractions(bc)
+    left, right = mode_fractions(qc)
+    # QC: >= 90% of its greedy actions at ONE optimum, (almost) none at the other.
+    assert max(left, right) > 0.9 and min(left, right) < 0.05, (left, right)
+    assert abs(left - right) > abs(bc_left - bc_right) + 0.5
+    assert bimodal_reward(qc).mean() > bimodal_reward(bc).mean()  # it found an optimum, just one
+
+
+# --------------------------------------------------------------------------------------------------------------
+# toy-pointmaze: every method against the shared BC start
+
+POINTMAZE = {
+    "pretrain.max_steps": 3000, "pretrain.eval_every": 100, "pretrain.eval_episodes": 16,
+    "pretrain.clip_threshold": 0.3,
+    "train.env_steps": 4000, "train.warmup_env_steps": 200, "train.checkpoint_every": 100_000,
+    "train.eval_every": 100_000, "train.eval_episodes": 8, "train.eval_envs": 4, "train.log_every": 200,
+    "train.num_envs": 4, "train.env_workers": 0,
+    "policy.hidden_dim": 32, "policy.num_layers": 2, "critic.hidden_dim": 32, "critic.num_layers": 2,
+    "actor.num_states": 8, "actor.group_size": 4, "critic.batch_size": 32, "actor.bc_batch_size": 16,
+}
+METHOD_OVERRIDES = {
+    "dppo": {"dppo.rollout_steps": 20, "dppo.batch_size": 64, "dppo.epochs": 4},
+    "calql": {"calql.critic_pretrain_steps": 200},
+    "wsrl": {"calql.critic_pretrain_steps": 200},
+}
+EVAL_EPISODES, EVAL_ENVS, EVAL_SEED = 32, 8, 12345
+SUCCESS_MARGIN = 4 / EVAL_EPISODES
+
+IMPROVING = ("ogpo+", "ogpo+ca", "awr", "fpo", "calql", "wsrl")
+NOT_IMPROVING = {  # documented expectations, measured numbers in the module docstring
+    "bptt": "the paper expects BPTT to fail (measured 0.0 success)",
+    "dppo": "on-policy DPPO is expected to be an order of magnitude slower (measured unchanged at 4000 steps)",
+    "ogpo": "without success-buffer BC, OGPO collapses on this tiny-critic budget (measured 0.0 success)",
+    "qc": "QC's best-of-N under the tiny critic collapses on pointmaze at this budget (measured 0.0 success)",
+    "expo": "EXPO's argmax-Q edits under the tiny critic collapse at this budget (measured 0.0 success)",
+}
+ALL_METHODS = (*IMPROVING, "dsrl", *NOT_IMPROVING)
+
+
+@pytest.fixture(scope="module")
+def pointmaze(tmp_path_factory):
+    """One clipped weak BC checkpoint, its evaluation, and a cache of one fine-tuning run per method."""
+    root = tmp_path_factory.mktemp("pointmaze")
+    task = get_task("toy-pointmaze")
+    demos = task.expert(40, 0)
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=POINTMAZE)
+    summary = pretrain(cfg, root / "bc", demos, progress=False)
+    assert summary["clipped"] and summary["bc_success"] <= 0.5  # a weak start with room to improve
+
+    def evaluate_checkpoint(path) -> dict:
+        acting, normalizer, _ = load_acting_policy(path)
+        return evaluate(task, acting, normalizer, EVAL_EPISODES, EVAL_ENVS, EVAL_SEED)
+
+    runs: dict[str, tuple] = {}
+
+    def run(method: str):
+        if method not in runs:
+            overrides = {**POINTMAZE, **METHOD_OVERRIDES.get(method, {})}
+            method_cfg = build_config("cpu", task="toy-pointmaze", algo=method, overrides=overrides)
+            finetune(method_cfg, root / method, init_checkpoint=root / "bc", demos=demos, progress=False)
+            runs[method] = (root / method, evaluate_checkpoint(root / method))
+        return runs[method]
+
+    return evaluate_checkpoint(root / "bc"), run
+
+
+def _improvement_params():
+    params = [pytest.param(m, id=m) for m in IMPROVING]
+    params += [pytest.param(m, id=m, marks=pytest.mark.xfail(strict=True, reason=why)) for m, why in NOT_IMPROVING.items()]
+    return params
+
+
+@pytest.mark.parametrize("method", _improvement_params())
+def test_pointmaze_method_improves_on_the_shared_bc_start(method, pointmaze):
+    bc, run = pointmaze
+    _, final = run(method)
+    assert final["eval/episodes"] == bc["eval/episodes"] == EVAL_EPISODES
+    assert final["eval/success_rate"] >= bc["eval/success_rate"] + SUCCESS_MARGIN, (bc, final)
+    assert final["eval/return"] > bc["eval/return"], (bc, final)
+
+
+def test_pointmaze_dsrl_does_not_fall_below_its_frozen_base(pointmaze):
+    bc, run = pointmaze
+    _, final = run("dsrl")
+    assert final["eval/return"] >= bc["eval/return"], (bc, final)
+
+
+@pytest.mark.parametrize("method", ALL_METHODS)
+def test_pointmaze_runs_stay_finite(method, pointmaze):
+    _, run = pointmaze
+    path, final = run(method)
+    assert math.isfinite(final["eval/return"])
+    _, states = load_checkpoint(path)
+    for group in ("policy", "policy_target", "critic"):
+        for key, value in states.get(group, {}).items():
+            assert torch.isfinite(value).all(), f"{method}: {group}.{key} is not finite"
+    rows = [json.loads(x) for x in (path / "metrics.jsonl").read_text().splitlines()]
+    numbers = [(k, v) for r in rows for k, v in r.items() if isinstance(v, float)]
+    bad = [(k, v) for k, v in numbers if not math.isfinite(v)]
+    assert not bad, f"{method}: non-finite metrics {bad[:5]}"
+    if method == "bptt":
+        norms = [r["bptt/noise_grad_norm"] for r in rows if "bptt/noise_grad_norm" in r]
+        assert norms and all(math.isfinite(n) for n in norms)
