@@ -132,3 +132,24 @@ def test_scripted_demos_are_written_as_robomimic_hdf5_and_read_back(tmp_path) ->
     np.testing.assert_array_equal(demos.rewards, again.rewards)
     np.testing.assert_array_equal(demos.sim_states, again.sim_states)
     assert demos.success.all() and demos.env_meta == default_env_args("lift")
+
+
+@pytest.mark.parametrize("name", list(SIZES))
+def test_every_task_runs_a_chunked_episode_with_exact_step_counts(name: str) -> None:
+    # A shortened limit keeps the test fast; the chunk of 7 does not divide it, so the last chunk is cut.
+    from dataclasses import replace
+
+    task = replace(get_task(name), max_episode_steps=30)
+    vec = VecEnv(task, 1, seed=0, workers=0)
+    try:
+        vec.start(1)
+        rng = np.random.default_rng(0)
+        total, finished = 0, []
+        while not vec.all_idle:
+            chunk = vec.step_chunk(rng.uniform(-1, 1, (1, 7, task.act_dim)).astype(np.float32))
+            total += chunk.num_steps
+            finished += chunk.finished
+        assert total == 30 and [r.length for r in finished] == [30] and not finished[0].success
+        assert finished[0].ret == -30.0  # -1 per step until success
+    finally:
+        vec.close()
