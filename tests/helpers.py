@@ -37,3 +37,16 @@ def snapshot(module: nn.Module) -> list[torch.Tensor]:
 
 def same(module: nn.Module, snap: list[torch.Tensor]) -> bool:
     return all(torch.equal(p, s) for p, s in zip(module.parameters(), snap))
+
+
+def assert_groups_equal(a: dict, b: dict, groups) -> None:
+    """Two loaded checkpoints hold bit-identical tensors in every one of `groups` (none of them empty)."""
+    from ogpo.train.checkpoint import flatten_state
+
+    for group in groups:
+        flat_a, flat_b = {}, {}
+        flatten_state(a[group], flat_a)
+        flatten_state(b[group], flat_b)
+        assert flat_a.keys() == flat_b.keys() and flat_a, group
+        for key, value in flat_a.items():
+            assert torch.equal(value, flat_b[key]), f"{group}{key} differs after resume"

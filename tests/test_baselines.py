@@ -14,10 +14,10 @@ from ogpo.config import ALGO_PRESETS, build_config
 from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_expert, bimodal_reward
 from ogpo.policies import make_policy
-from ogpo.train.checkpoint import flatten_state, load_checkpoint, save_checkpoint
+from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
-from helpers import filled_replay, same
+from helpers import assert_groups_equal, filled_replay, same
 
 BASELINES = ("qc", "dsrl", "expo")
 TINY = {"policy.hidden_dim": 32, "policy.num_layers": 2, "policy.time_embed_dim": 8, "policy.denoising_steps": 4,
@@ -367,13 +367,7 @@ def test_online_loop_resumes_exactly(name, tmp_path, bimodal_bc):
     _, b = load_checkpoint(tmp_path / "cut")
     algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg)
     assert set(algo.modules()) <= set(a)  # the extra networks are checkpoint groups of their own
-    for group in [*algo.modules(), "algo"]:
-        flat_a, flat_b = {}, {}
-        flatten_state(a[group], flat_a)
-        flatten_state(b[group], flat_b)
-        assert flat_a.keys() == flat_b.keys() and flat_a
-        for key, value in flat_a.items():
-            assert torch.equal(value, flat_b[key]), f"{group}{key} differs after resume"
+    assert_groups_equal(a, b, [*algo.modules(), "algo"])
 
 
 @pytest.mark.parametrize("name", BASELINES)

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from helpers import same, snapshot
+from helpers import assert_groups_equal, same, snapshot
 
 from ogpo.algos import ALGORITHMS, make_algorithm
 from ogpo.algos.dppo import DPPO, clip_schedule, gae, per_step_log_prob
@@ -19,7 +19,7 @@ from ogpo.envs.registry import get_task
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
-from ogpo.train.checkpoint import flatten_state, load_checkpoint, save_checkpoint
+from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
 from ogpo.train.evaluate import load_acting_policy
 from ogpo.train.online import add_chunk, finetune
 from ogpo.train.pretrain import pretrain
@@ -354,13 +354,7 @@ def test_finetune_checkpoints_mid_rollout_and_resumes_exactly(tmp_path, pointmaz
     _, b = load_checkpoint(tmp_path / "cut")
     assert meta["acting_policy"] == "algorithm" and a["algo"]["counters"]["iterations"] > at_cut["algo"]["counters"]["iterations"]
     assert a["algo"]["counters"]["env_steps_used"] <= full["env_steps"]
-    for group in ["policy", "value", "base_policy", "algo"]:
-        flat_a, flat_b = {}, {}
-        flatten_state(a[group], flat_a)
-        flatten_state(b[group], flat_b)
-        assert flat_a.keys() == flat_b.keys() and flat_a
-        for key, value in flat_a.items():
-            assert torch.equal(value, flat_b[key]), f"{group}{key} differs after resume"
+    assert_groups_equal(a, b, ["policy", "value", "base_policy", "algo"])
     assert not torch.equal(a["policy"]["epsilon.x_in.weight"], a["base_policy"]["epsilon.x_in.weight"])
     # The run is evaluated, and reloads for `ogpo eval`, as the composite it acts with.
     acting, _, _ = load_acting_policy(tmp_path / "full")

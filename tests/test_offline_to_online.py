@@ -10,7 +10,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from helpers import same, snapshot
+from helpers import assert_groups_equal, same, snapshot
 
 from ogpo import OGPOError
 from ogpo.algos import ALGORITHMS, make_algorithm
@@ -27,7 +27,7 @@ from ogpo.envs.registry import get_task
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train import online
-from ogpo.train.checkpoint import flatten_state, load_checkpoint
+from ogpo.train.checkpoint import load_checkpoint
 from ogpo.train.critic_pretrain import demo_buffer, pretrain_critic
 from ogpo.train.pretrain import pretrain
 
@@ -373,13 +373,7 @@ def test_finetune_pretrains_the_critic_and_resumes_exactly(name, tmp_path, point
     assert _comparable(_rows(tmp_path / "cut")) == _comparable(rows)
     _, a = load_checkpoint(tmp_path / "full")
     _, b = load_checkpoint(tmp_path / "cut")
-    for group in ("policy", "policy_target", "critic", "critic_target", "algo", "buffer"):
-        flat_a, flat_b = {}, {}
-        flatten_state(a[group], flat_a)
-        flatten_state(b[group], flat_b)
-        assert flat_a.keys() == flat_b.keys()
-        for key, value in flat_a.items():
-            assert torch.equal(value, flat_b[key]), f"{group}{key} differs after resume"
+    assert_groups_equal(a, b, ("policy", "policy_target", "critic", "critic_target", "algo", "buffer"))
     # No updates before the warm-up ends; every update after it.
     updates = {r["env_steps"]: r["train/updates"] for r in rows if "train/updates" in r}
     assert all(u == 0 for s, u in updates.items() if s < WARMUP[name]) and updates[600] > 0
