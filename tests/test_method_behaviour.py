@@ -4,26 +4,32 @@
 - toy-pointmaze: every method is run from ONE shared clip-BC checkpoint with the same budget, and the BC start
   and each final checkpoint are evaluated by `ogpo.train.evaluate.evaluate` on the same 32 seeded episodes.
 
-Budgets (measured on this CPU, torch threads = 1): POINTMAZE below, 4000 env steps per method (~10 s each;
-DPPO ~1 s). Method-specific overrides: DPPO `dppo.rollout_steps 20, dppo.batch_size 64, dppo.epochs 4` (its
-default 400-chunk rollouts would be a single iteration past the budget); Cal-QL/WSRL
-`calql.critic_pretrain_steps 200` (cpu preset 2000); WSRL's 5000-step frozen warm-up is replaced by the shared
-200-step warm-up (it would be longer than the budget).
+Budgets (measured on this CPU, torch threads = 1): POINTMAZE below, 4000 env steps per method (~10-40 s
+each). Method-specific overrides:
+- `ogpo`: the paper's actor EMA tau 0.005 instead of the preset's 0.05. The EMA policy is PPO's old policy, so
+  tau sets how far the policy may drift per update; at 0.05, advantages from the young critic (still far from
+  its values) random-walk plain OGPO off the route to 0.0 success. OGPO+'s success-buffer cloning anchors it.
+- `dppo`: 20 chunks per env per rollout, minibatch 64, 4 epochs, actor lr 1e-4 (DPPO's Gym setting; its robomimic
+  1e-5 does not move in this budget) and 20,000 env steps: on-policy, it needs more env steps (~1 s of compute
+  per 4000 here), which is the paper's claim.
+- Cal-QL/WSRL: `calql.critic_pretrain_steps 200` (cpu preset 2000); WSRL's 5000-step frozen warm-up is replaced
+  by the shared 200-step warm-up (it would be longer than the budget).
 
 Claim asserted ("improves"): final success >= BC success + 4/32 (four more of the 32 same-seed episodes
 succeed, so one or two lucky episodes do not count) and final mean return > BC mean return. DSRL (frozen base):
 final return >= BC return (it cannot fall below its base; measured it improves too).
 
-Measured at this budget (BC start: success 0.375, return -85.0): ogpo+ 0.72 / -72.8, ogpo+ca 0.53 / -79.6,
-awr 0.84 / -66.8, fpo 0.72 / -72.8, dsrl 0.62 / -69.2, calql 0.53 / -75.8, wsrl 0.56 / -77.9 hold the claim.
-Documented expectations that do NOT hold at any budget affordable here (marked xfail(strict=True), so a change
-that makes them pass is noticed):
+Measured (BC start: success 0.375, return -85.0; `pytest -s` prints them): ogpo 0.50 / -81.8, ogpo+ 0.72 /
+-72.8, ogpo+ca 0.53 / -79.6, awr 0.84 / -66.8, fpo 0.72 / -72.8, calql 0.53 / -75.8, wsrl 0.56 / -77.9, dppo
+0.59 / -77.0 (at 20k steps), dsrl 0.62 / -69.2 hold the claim. Documented expectations that do NOT hold at any
+budget affordable here (marked xfail(strict=True), so a change that makes them pass is noticed):
 - bptt -> 0.0 / -100 (the paper expects BPTT to fail);
-- dppo -> 0.375 / -85.0, unchanged (on-policy, about 12 PPO iterations in 4000 steps; the paper expects it to be
-  an order of magnitude slower);
-- ogpo -> 0.0 / -100, qc -> 0.0 / -100, expo -> 0.0 / -100: the three methods that act on or extract from the
-  critic with no success-buffer cloning collapse on this tiny-critic budget (also at 1200 steps, and at
-  `train.utd 1` with 2000 steps).
+- qc -> 0.0 / -100 and expo -> 0.0 / -100: both act by argmax of Q over samples of a base policy that is cloned
+  from their own replay. The critic starts optimistic (Q = 0 under a -1-per-step reward, reaching the true
+  values only after thousands of updates), so QC's argmax steers into the bottom-right corner (traced; EXPO's
+  rollouts were not), which no demo visits, and the base policy then clones those rollouts. With 12k env steps (3x) QC recovered to 0.97 in one
+  run (threads 1 throughout) and stayed at 0.0 in another (BC trained with 2 threads): the outcome is chaotic
+  in float rounding, so the test keeps the 4k budget. EXPO stayed at 0.0 at 12k; also at `train.utd 1`.
 For every method the run must stay finite (no NaN parameters or metrics); BPTT must log finite chain
 gradient norms.
 """
@@ -97,20 +103,20 @@ POINTMAZE = {
     "actor.num_states": 8, "actor.group_size": 4, "critic.batch_size": 32, "actor.bc_batch_size": 16,
 }
 METHOD_OVERRIDES = {
-    "dppo": {"dppo.rollout_steps": 20, "dppo.batch_size": 64, "dppo.epochs": 4},
+    "dppo": {"dppo.rollout_steps": 20, "dppo.batch_size": 64, "dppo.epochs": 4, "dppo.actor_lr": 1e-4,
+             "train.env_steps": 20_000},
+    "ogpo": {"actor.tau": 0.005},
     "calql": {"calql.critic_pretrain_steps": 200},
     "wsrl": {"calql.critic_pretrain_steps": 200},
 }
 EVAL_EPISODES, EVAL_ENVS, EVAL_SEED = 32, 8, 12345
 SUCCESS_MARGIN = 4 / EVAL_EPISODES
 
-IMPROVING = ("ogpo+", "ogpo+ca", "awr", "fpo", "calql", "wsrl")
+IMPROVING = ("ogpo", "ogpo+", "ogpo+ca", "awr", "fpo", "calql", "wsrl", "dppo")
 NOT_IMPROVING = {  # documented expectations, measured numbers in the module docstring
     "bptt": "the paper expects BPTT to fail (measured 0.0 success)",
-    "dppo": "on-policy DPPO is expected to be an order of magnitude slower (measured unchanged at 4000 steps)",
-    "ogpo": "without success-buffer BC, OGPO collapses on this tiny-critic budget (measured 0.0 success)",
-    "qc": "QC's best-of-N under the tiny critic collapses on pointmaze at this budget (measured 0.0 success)",
-    "expo": "EXPO's argmax-Q edits under the tiny critic collapse at this budget (measured 0.0 success)",
+    "qc": "QC's argmax-Q acting over its replay-cloned actor drives into an unvisited corner (0.0 at 4k and 12k steps)",
+    "expo": "EXPO's argmax-Q over its replay-cloned base drives into an unvisited corner (0.0 at 4k and 12k steps)",
 }
 ALL_METHODS = (*IMPROVING, "dsrl", *NOT_IMPROVING)
 
@@ -137,6 +143,7 @@ def pointmaze(tmp_path_factory):
             method_cfg = build_config("cpu", task="toy-pointmaze", algo=method, overrides=overrides)
             finetune(method_cfg, root / method, init_checkpoint=root / "bc", demos=demos, progress=False)
             runs[method] = (root / method, evaluate_checkpoint(root / method))
+            print(f"{method}: BC -> {runs[method][1]}")  # `pytest -s` shows the measured numbers
         return runs[method]
 
     return evaluate_checkpoint(root / "bc"), run
