@@ -6,13 +6,16 @@ policy horizon (H=4), with 1 env in this process and with `--envs` envs placed a
 `--envs` envs forced into this process for comparison. Each figure is the median of `--repeats` timed rounds of
 `--steps` env steps each, after one untimed round; construction and the first reset are not timed.
 
-Part 2, for `square` and `cube-single` (`--finetune-tasks`): a short OGPO+ run at the cpu preset from a brief
-BC start (the scripted expert's demos, `--bc-steps` BC steps, no clipping), and the fraction of its wall time
-spent inside `VecEnv.step_chunk` (the simulator, including worker-process traffic) and inside learner updates,
-read from the `time/*` metrics the online loop logs once warm-up is over.
+Part 2, the whole online loop, for `square` and `cube-single` (`--finetune-tasks`): a short run of every method
+(`--finetune-algos`) at the cpu preset from one brief BC start (the scripted expert's demos, `--bc-steps` BC
+steps, no clipping): env steps per second of wall time and the fraction of it spent inside `VecEnv.step_chunk`
+(the simulator, including worker-process traffic) and inside learner updates, read from the `time/*` metrics the
+online loop logs once warm-up is over (Cal-QL / WSRL pretrain their critic for 50 steps first, not timed).
+`--compile inductor` runs the same loop with compiled networks.
 
     python benchmarks/env_speed.py                      # every task, then square and cube-single fine-tuning
     python benchmarks/env_speed.py --tasks lift door --skip-finetune
+    python benchmarks/env_speed.py --tasks cube-single --finetune-tasks cube-single --finetune-algos ogpo+ qc
 """
 
 from __future__ import annotations
@@ -48,32 +51,45 @@ def steps_per_second(task, num_envs: int, workers: int, steps: int, repeats: int
         vec.close()
 
 
-def finetune_time_split(task_name: str, env_steps: int, bc_steps: int, threads: int) -> dict:
+def finetune_time_split(task_name: str, algos: list[str], env_steps: int, bc_steps: int, threads: int,
+                        compile_mode: str) -> list[dict]:
+    """One short fine-tuning run per method from one brief BC start; each run's median time split after warm-up."""
     from ogpo.cli import generate_demos
-    from ogpo.config import build_config
+    from ogpo.config import ALGO_PRESETS, build_config
     from ogpo.train.online import finetune
     from ogpo.train.pretrain import pretrain
 
-    overrides = {"train.env_steps": env_steps, "train.warmup_env_steps": min(1000, env_steps // 4),
+    overrides = {"train.env_steps": env_steps,
                  "train.eval_every": 10**9, "train.eval_episodes": 2, "train.checkpoint_every": 10**9,
-                 "train.log_every": max(500, env_steps // 8), "train.threads": threads,
+                 "train.log_every": max(500, env_steps // 8), "train.threads": threads, "train.compile": compile_mode,
                  "pretrain.max_steps": bc_steps, "pretrain.clip_threshold": 0.0, "pretrain.eval_every": 10**9,
-                 "pretrain.eval_episodes": 2}
-    cfg = build_config("cpu", task=task_name, algo="ogpo+", overrides=overrides)
+                 "pretrain.eval_episodes": 2, "calql.critic_pretrain_steps": 50}
+    results = []
     with tempfile.TemporaryDirectory() as root:
         demos = generate_demos(task_name, 10, seed=0, out=None)
-        pretrain(cfg, Path(root) / "bc", demos, progress=False)
-        tick = time.perf_counter()
-        finetune(cfg, Path(root) / "ft", init_checkpoint=Path(root) / "bc", progress=False)
-        wall = time.perf_counter() - tick
-        rows = [json.loads(line) for line in (Path(root) / "ft" / "metrics.jsonl").read_text().splitlines()]
-    timed = [r for r in rows if "time/sim_fraction" in r and r["env_steps"] > cfg.train.warmup_env_steps]
-    return {
-        "task": task_name, "env_steps": env_steps, "wall_s": round(wall, 1), "num_envs": cfg.train.num_envs,
-        "sim_fraction": statistics.median(r["time/sim_fraction"] for r in timed),
-        "update_fraction": statistics.median(r["time/update_fraction"] for r in timed),
-        "env_steps_per_s": statistics.median(r["time/env_steps_per_s"] for r in timed),
-    }
+        pretrain(build_config("cpu", task=task_name, algo="ogpo+", overrides=overrides), Path(root) / "bc", demos,
+                 progress=False)
+        for algo in algos:
+            # A short warm-up, never longer than the method's own (DPPO's is 0: it learns from its first rollout).
+            warmup = min(1000, env_steps // 4, ALGO_PRESETS[algo].get("train.warmup_env_steps", 1000))
+            cfg = build_config("cpu", task=task_name, algo=algo,
+                               overrides={**overrides, "train.warmup_env_steps": warmup})
+            tick = time.perf_counter()
+            finetune(cfg, Path(root) / algo, init_checkpoint=Path(root) / "bc", demos=demos, progress=False)
+            wall = time.perf_counter() - tick
+            rows = [json.loads(line) for line in (Path(root) / algo / "metrics.jsonl").read_text().splitlines()]
+            timed = [r for r in rows if "time/sim_fraction" in r and r["env_steps"] > cfg.train.warmup_env_steps]
+            results.append({
+                "task": task_name, "algo": algo, "env_steps": env_steps, "wall_s": round(wall, 1),
+                "num_envs": cfg.train.num_envs, "compile": compile_mode,
+                "sim_fraction": statistics.median(r["time/sim_fraction"] for r in timed),
+                "update_fraction": statistics.median(r["time/update_fraction"] for r in timed),
+                "env_steps_per_s": statistics.median(r["time/env_steps_per_s"] for r in timed),
+            })
+            r = results[-1]
+            print(f"{task_name:<14}{algo:<10}{r['env_steps_per_s']:>12.1f}{r['sim_fraction']:>11.2f}"
+                  f"{r['update_fraction']:>9.2f}{r['wall_s']:>8.1f}", flush=True)
+    return results
 
 
 def main() -> None:
@@ -85,7 +101,10 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000, help="env steps per timed round")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--finetune-tasks", nargs="*", default=["square", "cube-single"])
+    parser.add_argument("--finetune-algos", nargs="*", help="methods of the fine-tuning part (default: all of `ogpo algos`)")
     parser.add_argument("--finetune-steps", type=int, default=4000)
+    parser.add_argument("--compile", default="none", choices=("none", "inductor", "cudagraphs"),
+                        help="train.compile of the fine-tuning runs")
     parser.add_argument("--bc-steps", type=int, default=200)
     parser.add_argument("--threads", type=int, default=2, help="torch threads of the fine-tuning runs")
     parser.add_argument("--skip-finetune", action="store_true")
@@ -100,12 +119,15 @@ def main() -> None:
         print(f"{task.name:<18}{single:>10.0f}{several:>26.0f}{workers:>9}{in_process:>22.0f}", flush=True)
     if args.skip_finetune:
         return
-    print("\nfine-tuning (cpu preset, OGPO+): share of wall time after warm-up")
-    print(f"{'task':<14}{'env steps/s':>12}{'simulator':>11}{'updates':>9}{'wall s':>8}")
+    from ogpo.algos import ALGORITHMS
+
+    print(f"\nfine-tuning (cpu preset, train.compile {args.compile}): share of wall time after warm-up")
+    print(f"{'task':<14}{'method':<10}{'env steps/s':>12}{'simulator':>11}{'updates':>9}{'wall s':>8}")
+    results = []
     for name in args.finetune_tasks:
-        r = finetune_time_split(name, args.finetune_steps, args.bc_steps, args.threads)
-        print(f"{name:<14}{r['env_steps_per_s']:>12.1f}{r['sim_fraction']:>11.2f}{r['update_fraction']:>9.2f}"
-              f"{r['wall_s']:>8.1f}", flush=True)
+        results += finetune_time_split(name, args.finetune_algos or list(ALGORITHMS), args.finetune_steps,
+                                       args.bc_steps, args.threads, args.compile)
+    print(json.dumps(results))
 
 
 if __name__ == "__main__":

@@ -41,8 +41,22 @@ The reference time of an update is the sum of its GEMM times, so its "matmul GFL
 implementation spending time only in those same GEMMs would reach; "fraction" = achieved / matmul GFLOP/s.
 The target is a fraction of at least 0.5.
 
-Usage: python benchmarks/update_throughput.py [--presets cpu,paper] [--repeats N] [--device cpu|cuda]
-       [--threads T] [--verify-flops]
+Every method
+------------
+`--sections methods` times `update_critic` and `update_actor` of every off-policy method in `ogpo algos` (same
+preset, same random replay; Cal-QL on its own Monte-Carlo-return buffer), as medians, with each one's cost
+relative to OGPO+. One env step costs `train.utd` critic updates and `train.utd / actor_update_every` actor
+updates (the method's preset says which). DPPO learns from its own rollouts, not from replay: its cost per env
+step is measured by `benchmarks/loop_throughput.py`, which times the whole online loop for every method.
+
+Compiled networks
+-----------------
+`--sections compile` times the OGPO+ actor and critic updates with `train.compile` none (eager), inductor
+(torch.compile) and, on CUDA, cudagraphs (inductor's reduce-overhead mode), all in the same run, and prints the
+speed-up against eager. Compilation happens in the untimed warm-up calls.
+
+Usage: python benchmarks/update_throughput.py [--presets cpu,paper] [--sections core,methods,compile]
+       [--methods ogpo+,qc,...] [--repeats N] [--device cpu|cuda] [--threads T] [--verify-flops]
 """
 
 from __future__ import annotations
@@ -57,7 +71,7 @@ from typing import Callable
 
 import torch
 
-from ogpo.algos import make_algorithm
+from ogpo.algos import ALGORITHMS, make_algorithm
 from ogpo.algos.ogpo import group_advantages, ppo_clip_loss
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import RunConfig, build_config
@@ -211,10 +225,14 @@ class MatmulReference:
 # ----------------------------------------------------------------------------------------------- set-up
 
 
-def fill_replay(device: torch.device, rows: int = 8, steps: int = 600, seed: int = 0) -> ReplayBuffer:
-    """Random transitions in rows parallel env streams; episodes end w.p. 1/50 per step, half of them successful."""
+def fill_replay(device: torch.device, algo=None, rows: int = 8, steps: int = 600, seed: int = 0) -> ReplayBuffer:
+    """Random transitions in rows parallel env streams; episodes end w.p. 1/50 per step, half of them successful.
+    With `algo`, the buffer is the one its online loop would use (`make_replay`, e.g. Cal-QL's)."""
     gen = torch.Generator().manual_seed(seed)
-    replay = ReplayBuffer(rows, rows * steps, OBS_DIM, ACT_DIM, device)
+    if algo is not None and hasattr(algo, "make_replay"):
+        replay = algo.make_replay(rows, rows * steps, OBS_DIM, ACT_DIM)
+    else:
+        replay = ReplayBuffer(rows, rows * steps, OBS_DIM, ACT_DIM, device)
     ids = torch.arange(rows, device=device)
 
     def rand(*shape: int) -> torch.Tensor:
@@ -380,10 +398,8 @@ def load_average() -> float | None:
 def run_preset(preset: str, args: argparse.Namespace, device: torch.device) -> dict:
     repeats = args.repeats or DEFAULT_REPEATS.get(preset, 3)
     warmup = args.warmup if args.warmup is not None else DEFAULT_WARMUP.get(preset, 1)
-    torch.manual_seed(0)
-    cfg = build_config(preset, task=TASK, algo="ogpo+", overrides={"train.device": device.type})
-    algo = make_algorithm(make_policy(OBS_DIM, ACT_DIM, cfg.policy), cfg, device=str(device))
-    replay = fill_replay(device)
+    algo, replay = build(preset, "ogpo+", device)
+    cfg = algo.cfg
     critic_rows = len(algo.sample_critic_batch(replay).reward_sum)
     p, c, a = cfg.policy, cfg.critic, cfg.actor
     print(f"\n=== preset {preset}: policy {p.num_layers}x{p.hidden_dim}, K={p.denoising_steps}, D={p.horizon * ACT_DIM}; "
@@ -412,6 +428,65 @@ def run_preset(preset: str, args: argparse.Namespace, device: torch.device) -> d
     return summary
 
 
+def build(preset: str, algo: str, device: torch.device, compile_mode: str = "none"):
+    torch.manual_seed(0)
+    cfg = build_config(preset, task=TASK, algo=algo, overrides={"train.device": device.type, "train.compile": compile_mode})
+    built = make_algorithm(make_policy(OBS_DIM, ACT_DIM, cfg.policy), cfg, device=str(device))
+    return built, fill_replay(device, built)
+
+
+def update_medians(algo, replay: ReplayBuffer, device: torch.device, repeats: int, warmup: int) -> dict[str, float]:
+    """Median ms of `update_critic` and `update_actor`, each round timing both back to back."""
+    times: dict[str, list[float]] = {"critic": [], "actor": []}
+    for i in range(warmup + repeats):
+        critic_s = time_once(lambda: algo.update_critic(replay), device)
+        actor_s = time_once(lambda: algo.update_actor(replay), device)
+        if i >= warmup:
+            times["critic"].append(critic_s)
+            times["actor"].append(actor_s)
+    return {k: statistics.median(v) * 1e3 for k, v in times.items()}
+
+
+def run_methods(preset: str, names: list[str], device: torch.device, repeats: int, warmup: int) -> list[dict]:
+    """Critic and actor update medians of every off-policy method, and the cost of one env step at its preset."""
+    print(f"\n=== every method, preset {preset}: median ms per update ({repeats} repeats after {warmup} warm-up) ===")
+    print(f"  {'method':<10}{'critic ms':>11}{'actor ms':>10}{'utd':>6}{'actor every':>13}{'ms / env step':>15}"
+          f"{'vs ogpo+':>10}")
+    rows = []
+    for name in names:
+        algo, replay = build(preset, name, device)
+        ms = update_medians(algo, replay, device, repeats, warmup)
+        t = algo.cfg.train
+        per_step = t.utd * (ms["critic"] + ms["actor"] / t.actor_update_every)
+        rows.append({"method": name, "critic_ms": round(ms["critic"], 3), "actor_ms": round(ms["actor"], 3),
+                     "utd": t.utd, "actor_update_every": t.actor_update_every, "ms_per_env_step": round(per_step, 3)})
+    base = next((r["ms_per_env_step"] for r in rows if r["method"] == "ogpo+"), None)
+    for r in rows:
+        rel = f"{r['ms_per_env_step'] / base:.2f}x" if base else ""
+        print(f"  {r['method']:<10}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['utd']:>6g}"
+              f"{r['actor_update_every']:>13}{r['ms_per_env_step']:>15.2f}{rel:>10}")
+    return rows
+
+
+def run_compile(preset: str, modes: list[str], device: torch.device, repeats: int, warmup: int) -> list[dict]:
+    """OGPO+ update medians per `train.compile` mode in one run, with the speed-up over eager."""
+    print(f"\n=== compiled networks, preset {preset}, ogpo+: median ms ({repeats} repeats after {warmup} warm-up "
+          f"calls, which include compilation) ===")
+    rows = []
+    for mode in modes:
+        start = time.perf_counter()
+        algo, replay = build(preset, "ogpo+", device, mode)
+        ms = update_medians(algo, replay, device, repeats, warmup)
+        rows.append({"compile": mode, "actor_ms": round(ms["actor"], 3), "critic_ms": round(ms["critic"], 3),
+                     "setup_and_warmup_s": round(time.perf_counter() - start - (ms["actor"] + ms["critic"]) * repeats / 1e3, 1)})
+    eager = rows[0]
+    for r in rows:
+        print(f"  {r['compile']:<11} actor {r['actor_ms']:>9.2f} ms ({eager['actor_ms'] / r['actor_ms']:.2f}x)   critic "
+              f"{r['critic_ms']:>8.2f} ms ({eager['critic_ms'] / r['critic_ms']:.2f}x)   set-up + warm-up "
+              f"{r['setup_and_warmup_s']:.1f} s")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", default="cpu,paper", help="comma-separated presets (default cpu,paper)")
@@ -420,9 +495,19 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=None, help=f"untimed calls first (default {DEFAULT_WARMUP})")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 keeps torch's default)")
+    parser.add_argument("--sections", default="core,methods,compile",
+                        help="core: OGPO+ breakdown vs matmul speed; methods: every method; compile: eager vs compiled")
+    parser.add_argument("--methods", default="all", help="comma-separated methods for --sections methods (default all)")
     parser.add_argument("--verify-flops", action="store_true",
                         help="also count GEMM FLOPs of one update with torch's FlopCounterMode")
+    parser.add_argument("--peak-tflops", type=float, default=0.0,
+                        help="the device's nominal dense matmul peak (e.g. H100 SXM: 494.7 TF32, 989.4 bf16) to also "
+                             "print each update's fraction of it")
+    parser.add_argument("--tf32", action="store_true",
+                        help="TF32 matmuls (torch.set_float32_matmul_precision('high')) for updates and the reference")
     args = parser.parse_args()
+    if args.tf32:
+        torch.set_float32_matmul_precision("high")
     if args.threads > 0:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -430,8 +515,29 @@ def main() -> None:
         parser.error("--device cuda but torch.cuda.is_available() is False")
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"ogpo update throughput on {name}; torch {torch.__version__}; task {TASK} (obs {OBS_DIM}, act {ACT_DIM}); "
-          f"medians quoted")
-    summaries = [run_preset(p.strip(), args, device) for p in args.presets.split(",") if p.strip()]
+          f"fp32 matmul precision {torch.get_float32_matmul_precision()}; medians quoted")
+    sections = {x.strip() for x in args.sections.split(",")}
+    methods = [m for m in ALGORITHMS if m != "dppo"] if args.methods == "all" else args.methods.split(",")
+    modes = ["none", "inductor"] + (["cudagraphs"] if device.type == "cuda" else [])
+    summaries = []
+    for preset in (p.strip() for p in args.presets.split(",") if p.strip()):
+        repeats = args.repeats or DEFAULT_REPEATS.get(preset, 3)
+        warmup = args.warmup if args.warmup is not None else DEFAULT_WARMUP.get(preset, 1)
+        summary: dict = {"preset": preset}
+        if "core" in sections:
+            summary.update(run_preset(preset, args, device))
+        if "methods" in sections:
+            summary["methods"] = run_methods(preset, methods, device, repeats, warmup)
+        if "compile" in sections:
+            summary["compile"] = run_compile(preset, modes, device, repeats, max(warmup, 3))
+        summaries.append(summary)
+    if args.peak_tflops > 0:
+        for s in summaries:
+            for update in ("actor", "critic"):
+                if update in s:
+                    s[update]["fraction_of_peak"] = round(s[update]["gflops"] / 1e3 / args.peak_tflops, 5)
+                    print(f"  {s['preset']} {update} update: {s[update]['gflops'] / 1e3:.1f} TFLOP/s = "
+                          f"{s[update]['fraction_of_peak']:.3f} of the nominal {args.peak_tflops:g} TFLOP/s")
     print()
     for s in summaries:
         print(json.dumps(s, sort_keys=True))

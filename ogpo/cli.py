@@ -1,4 +1,4 @@
-"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, demo."""
+"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, demo, report, sweep."""
 
 from __future__ import annotations
 
@@ -194,6 +194,20 @@ def cmd_demo(args) -> dict:
     return summary
 
 
+def cmd_report(args) -> dict:
+    from ogpo.report import build_report
+
+    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps)
+    print(text, end="")
+    return report
+
+
+def cmd_sweep(args) -> list:
+    from ogpo.sweep import sweep_from_args
+
+    return sweep_from_args(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -253,6 +267,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--final-episodes", type=int, default=50)
     _config_parser(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("report", help="success curves, 95%% bands and steps-to-threshold over seeds of finished runs")
+    p.add_argument("runs", nargs="+", help="run directories or folders holding them")
+    p.add_argument("--out", default="report", help="output directory (default ./report)")
+    p.add_argument("--title")
+    p.add_argument("--label-by", nargs="+", default=[], metavar="KEY",
+                   help="dotted config keys appended to the label, e.g. actor.extraction")
+    p.add_argument("--max-env-steps", type=int, help="only evaluations up to this env step (runs of different lengths)")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("sweep", help="a grid of tasks x methods x seeds from one shared BC start per task (Ray)")
+    p.add_argument("--out", required=True, help="sweep directory")
+    p.add_argument("--grid", help="TOML file: tasks, algos, seeds, preset, [set], [bc], [variants.NAME]")
+    p.add_argument("--tasks", nargs="+")
+    p.add_argument("--algos", nargs="+")
+    p.add_argument("--seeds", nargs="+", type=int, help="default 0")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override for every run (repeatable)")
+    p.add_argument("--preset", choices=("cpu", "paper"), help="default cpu")
+    p.add_argument("--bc", action="append", metavar="TASK=RUN_DIR", help="start TASK from this BC run (repeatable)")
+    p.add_argument("--local", action="store_true", help="run one after another in this process, without Ray")
+    p.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a new local Ray)")
+    p.add_argument("--cpus-per-run", type=int, default=1, help="Ray CPUs, torch threads and env workers per run")
+    p.add_argument("--dry-run", action="store_true", help="print the grid and what each run would do")
+    p.set_defaults(func=cmd_sweep)
     return parser
 
 

@@ -169,6 +169,8 @@ class TrainConfig:
     """Environment steps between training-metric rows."""
     threads: int = 0
     """torch CPU threads (0 keeps torch's default)."""
+    compile: str = "none"
+    """Compile the policy and critic networks: none (eager), inductor (torch.compile), cudagraphs (also CUDA graphs; CUDA only)."""
 
 
 # Settings of the methods OGPO is compared with (REFERENCE.md section 4 gives their public code's defaults).
@@ -403,7 +405,8 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
-    "actor.advantage": ("vanilla", "conservative"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
+    "actor.advantage": ("vanilla", "conservative"),
+    "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),
     "fpo.sample_mode": ("ode", "sde"), "bptt.mode": ("ode", "sde"), "bptt.critic": ("online", "target"),
 }

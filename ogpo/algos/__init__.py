@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 from ogpo import OGPOError
 from ogpo.algos.awr import AWR
-from ogpo.algos.base import Algorithm, NonFiniteLossError
+from ogpo.algos.base import Algorithm, NonFiniteLossError, compile_networks
 from ogpo.algos.bptt import BPTT
 from ogpo.algos.calql import CalQL
 from ogpo.algos.dppo import DPPO
@@ -63,7 +63,9 @@ def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu"
         raise OGPOError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)} (see `ogpo algos`)")
     if kind not in ALGORITHMS[name].policies:
         raise OGPOError(f"--algo {name} does not take a {kind} policy; it accepts {', '.join(ALGORITHMS[name].policies)}")
-    return ALGORITHMS[name].cls(policy, cfg, device)
+    algo = ALGORITHMS[name].cls(policy, cfg, device)
+    compile_networks(algo, cfg.train.compile)
+    return algo
 
 
 __all__ = ["ALGORITHMS", "AlgoInfo", "Algorithm", "NonFiniteLossError", "OGPO", "make_algorithm"]

@@ -15,6 +15,7 @@ from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
 from ogpo.critics import CriticEnsemble, critic_loss, ema_update, td_target
 from ogpo.policies import GenerativePolicy
+from ogpo.policies.base import ConditionalMLP
 
 if TYPE_CHECKING:
     from ogpo.envs.vector import ChunkSteps
@@ -39,6 +40,26 @@ def warmup_cosine(step: int, warmup: int, decay: int, peak: float, end: float) -
         return peak * (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(decay, 1))
     return end + 0.5 * (peak - end) * (1 + math.cos(math.pi * progress))
+
+
+def compile_networks(algo: "Algorithm", how: str) -> None:
+    """Compile every policy and critic network of `algo` in place (`train.compile`).
+
+    `nn.Module.compile` keeps parameter names, so checkpoints, EMA updates and optimisers are unaffected. A call
+    site whose shapes change (acting on however many envs finished their chunk) is recompiled once with dynamic
+    shapes, so each site costs at most two compilations.
+    "cudagraphs" is inductor's reduce-overhead mode: it also captures CUDA graphs, which removes the per-kernel
+    launch cost that dominates these small MLPs on a GPU.
+    """
+    if how == "none":
+        return
+    if how == "cudagraphs" and algo.device.type != "cuda":
+        raise OGPOError("train.compile cudagraphs needs a CUDA device (train.device cuda); use inductor on CPU")
+    mode = "reduce-overhead" if how == "cudagraphs" else None
+    for module in algo.modules().values():
+        for network in module.modules():
+            if isinstance(network, (ConditionalMLP, CriticEnsemble)):
+                network.compile(mode=mode)
 
 
 def concat_batches(a: SequenceBatch, b: SequenceBatch) -> SequenceBatch:

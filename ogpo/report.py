@@ -1,0 +1,281 @@
+"""`ogpo report`: success-rate curves over seeds, confidence bands and sample-efficiency numbers of finished runs.
+
+A run is one seed of one (task, label). The label is `sweep.json`'s label when the sweep runner wrote one, else
+`train.algo`, followed by `key=value` for each `--label-by` config key. Each run's online evaluations are
+interpolated onto a regular grid of its group's eval interval, from step 0 to the last step every seed reached;
+the statistics below are taken over seeds on that grid.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+from ogpo import OGPOError
+
+CONFIDENCE = 0.95
+THRESHOLDS = (0.5, 0.8)
+MIN_IQM_SEEDS = 5
+"""The IQM trims a quarter of the seeds at each end: below five seeds it is no longer a robust summary."""
+BOOTSTRAP_REPS = 10_000
+TOLERANCE = 1e-9
+"""Slack on threshold comparisons: the mean of equal success rates can round to just below them."""
+
+
+# --- statistics over seeds (axis 0 is always the seed) ---------------------------------------------------------
+
+def t_interval(values: np.ndarray, confidence: float = CONFIDENCE) -> tuple[np.ndarray, np.ndarray | None]:
+    """Mean over seeds and the Student-t half-width t_{(1+c)/2, S-1} * sd / sqrt(S) of values (S, ...).
+
+    With one seed there is no spread to estimate and the half-width is None.
+    """
+    values = np.asarray(values, dtype=float)
+    mean = values.mean(axis=0)
+    num_seeds = values.shape[0]
+    if num_seeds < 2:
+        return mean, None
+    t = stats.t.ppf((1 + confidence) / 2, df=num_seeds - 1)
+    return mean, t * values.std(axis=0, ddof=1) / np.sqrt(num_seeds)
+
+
+def iqm(values: np.ndarray) -> np.ndarray:
+    """Interquartile mean over seeds (rliable): the mean of the middle 50% of values (S, ...)."""
+    return stats.trim_mean(np.asarray(values, dtype=float), 0.25, axis=0)
+
+
+def bootstrap_iqm_ci(values: np.ndarray, confidence: float = CONFIDENCE, reps: int = BOOTSTRAP_REPS,
+                     seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile-bootstrap interval of the IQM of values (S, ...), resampling seeds with replacement.
+
+    Seeded, so the same values always give the same interval.
+    """
+    values = np.asarray(values, dtype=float)
+    picks = np.random.default_rng(seed).integers(0, values.shape[0], size=(reps, values.shape[0]))  # (B, S)
+    resampled = stats.trim_mean(values[picks], 0.25, axis=1)  # (B, ...)
+    tail = (1 - confidence) / 2 * 100
+    low, high = np.percentile(resampled, [tail, 100 - tail], axis=0)
+    return low, high
+
+
+# --- curves on a common grid -------------------------------------------------------------------------------------
+
+def common_grid(steps: list[np.ndarray], spacing: int) -> np.ndarray:
+    """Multiples of `spacing` from the latest first evaluation to the earliest last one: where every seed has data.
+
+    steps: one increasing array (E_s,) of evaluation env steps per seed. Returns (G,).
+    """
+    start = max(s[0] for s in steps)
+    end = min(s[-1] for s in steps)
+    grid = np.arange(0, end + 1, spacing)
+    return grid[grid >= start]
+
+
+def on_grid(steps: np.ndarray, success: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """One seed's success rates (E,) at its evaluation steps (E,), linearly interpolated to grid (G,)."""
+    return np.interp(grid, steps, success)
+
+
+def steps_to_threshold(grid: np.ndarray, curve: np.ndarray, threshold: float) -> int | None:
+    """First grid step (G,) where curve (G,) reaches threshold; None if it never does."""
+    reached = np.flatnonzero(curve >= threshold - TOLERANCE)
+    return int(grid[reached[0]]) if reached.size else None
+
+
+def dip(grid: np.ndarray, curve: np.ndarray) -> tuple[float, int]:
+    """Offline-to-online dip of curve (G,): start minus minimum (0 if it never falls below the start), and the
+    grid step of the minimum."""
+    lowest = int(np.argmin(curve))
+    return max(float(curve[0] - curve[lowest]), 0.0), int(grid[lowest])
+
+
+# --- reading run directories -----------------------------------------------------------------------------------
+
+@dataclass
+class Run:
+    path: Path
+    task: str
+    label: str
+    seed: int
+    env_steps: int
+    """Budget: train.env_steps."""
+    eval_every: int
+    eval_episodes: int
+    """Episodes per evaluation point: train.eval_episodes."""
+    steps: np.ndarray
+    """(E,) env steps of the online evaluations, increasing, the first at 0 (the BC start)."""
+    success: np.ndarray
+    """(E,) success rate of each evaluation."""
+
+
+def config_value(config: dict, key: str, where: Path):
+    """The value of a dotted key such as `actor.extraction` in a config.json dict."""
+    value = config
+    for part in key.split("."):
+        if not isinstance(value, dict) or part not in value:
+            raise OGPOError(f"--label-by {key}: {where / 'config.json'} has no such key")
+        value = value[part]
+    return value
+
+
+def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> Run | None:
+    """The run in directory `path`, or None when it has no online evaluations (e.g. a BC pretraining run).
+    With `max_env_steps` only the evaluations up to that step count (to compare runs of different lengths)."""
+    with (path / "metrics.jsonl").open() as f:
+        evals = [row for row in map(json.loads, filter(str.strip, f))
+                 if row.get("phase") == "online" and "eval/success_rate" in row
+                 and (max_env_steps is None or row["env_steps"] <= max_env_steps)]
+    if not evals:
+        return None
+    evals.sort(key=lambda row: row["env_steps"])
+    config = json.loads((path / "config.json").read_text())
+    sweep_path = path / "sweep.json"
+    label = json.loads(sweep_path.read_text())["label"] if sweep_path.exists() else config["train"]["algo"]
+    label = " ".join([label, *(f"{key}={config_value(config, key, path)}" for key in label_by)])
+    train = config["train"]
+    budget = train["env_steps"] if max_env_steps is None else min(train["env_steps"], max_env_steps)
+    return Run(path=path, task=train["task"], label=label, seed=train["seed"], env_steps=budget,
+               eval_every=train["eval_every"], eval_episodes=train["eval_episodes"],
+               steps=np.array([row["env_steps"] for row in evals], dtype=float),
+               success=np.array([row["eval/success_rate"] for row in evals], dtype=float))
+
+
+def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> list[Run]:
+    """Every fine-tuning run at or below `paths`: a folder with config.json and metrics.jsonl holding online
+    evaluations. Raises OGPOError when there is none."""
+    found: dict[Path, Run] = {}
+    for path in map(Path, paths):
+        if not path.exists():
+            raise OGPOError(f"{path} does not exist")
+        for config in sorted(path.rglob("config.json")):
+            folder = config.parent.resolve()
+            if folder not in found and (folder / "metrics.jsonl").exists():
+                run = load_run(folder, label_by, max_env_steps)
+                if run is not None:
+                    found[folder] = run
+    if not found:
+        raise OGPOError(f"no fine-tuning runs (config.json and metrics.jsonl with online evaluations) under "
+                        f"{', '.join(map(str, paths))}")
+    return list(found.values())
+
+
+def group_runs(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
+    """task -> label -> runs (one per seed), sorted by name; two runs of one seed in a group are an error."""
+    groups: dict[str, dict[str, list[Run]]] = {}
+    for run in sorted(runs, key=lambda r: (r.task, r.label, r.seed)):
+        group = groups.setdefault(run.task, {}).setdefault(run.label, [])
+        twin = next((other for other in group if other.seed == run.seed), None)
+        if twin is not None:
+            raise OGPOError(f"{twin.path} and {run.path} are both seed {run.seed} of {run.label!r} on {run.task}; "
+                            f"pass --label-by with the config key that tells them apart")
+        group.append(run)
+    return groups
+
+
+# --- the report ----------------------------------------------------------------------------------------------------
+
+def summarize(runs: list[Run]) -> dict:
+    """The report's numbers for the seeds of one (task, label)."""
+    grid = common_grid([r.steps for r in runs], min(r.eval_every for r in runs))  # (G,)
+    curves = np.stack([on_grid(r.steps, r.success, grid) for r in runs])  # (S, G)
+    mean, half = t_interval(curves)
+    final = np.array([r.success[-1] for r in runs])  # (S,)
+    final_mean, final_half = t_interval(final)
+    dip_value, dip_step = dip(grid, mean)
+    summary = {
+        "seeds": [r.seed for r in runs], "runs": [str(r.path) for r in runs],
+        "env_steps": sorted({r.env_steps for r in runs}), "eval_episodes": sorted({r.eval_episodes for r in runs}),
+        "start": float(mean[0]),
+        "final": {"mean": float(final_mean), "ci": None if final_half is None else float(final_half),
+                  "values": final.tolist()},
+        "final_iqm": None,
+        "steps_to": {str(t): {"env_steps": steps_to_threshold(grid, mean, t),
+                              "seeds_reached": int((curves >= t - TOLERANCE).any(axis=1).sum())} for t in THRESHOLDS},
+        "dip": {"value": dip_value, "env_steps": dip_step},
+        "curve": {"env_steps": grid.astype(int).tolist(), "mean": mean.tolist(),
+                  "ci_low": None if half is None else (mean - half).tolist(),
+                  "ci_high": None if half is None else (mean + half).tolist()},
+    }
+    if len(runs) >= MIN_IQM_SEEDS:
+        low, high = bootstrap_iqm_ci(final)
+        summary["final_iqm"] = {"iqm": float(iqm(final)), "ci_low": float(low), "ci_high": float(high)}
+    return summary
+
+
+def plot_task(task: str, labels: dict[str, dict], path: Path, title: str | None = None) -> Path:
+    """Mean success rate against env steps, one line and 95% band per label, dotted lines at the thresholds."""
+    # The Figure API without pyplot: no global backend state, and it renders with Agg.
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
+    for label, summary in labels.items():
+        curve = summary["curve"]
+        (line,) = ax.plot(curve["env_steps"], curve["mean"], label=f"{label} (n={len(summary['seeds'])})")
+        if curve["ci_low"] is not None:
+            ax.fill_between(curve["env_steps"], curve["ci_low"], curve["ci_high"], color=line.get_color(), alpha=0.2)
+    for threshold in THRESHOLDS:
+        ax.axhline(threshold, color="gray", linestyle=":", linewidth=1)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize="small")
+    ax.set_title(f"{title}: {task}" if title else task)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    return path
+
+
+def _steps_cell(reached: dict, num_seeds: int) -> str:
+    steps = "not reached" if reached["env_steps"] is None else f"{reached['env_steps']:,}"
+    return f"{steps} ({reached['seeds_reached']}/{num_seeds})"
+
+
+def _row(label: str, s: dict) -> list[str]:
+    n = len(s["seeds"])
+    final = f"{s['final']['mean']:.2f}" + ("" if s["final"]["ci"] is None else f" ± {s['final']['ci']:.2f}")
+    q = s["final_iqm"]
+    final_iqm = "—" if q is None else f"{q['iqm']:.2f} [{q['ci_low']:.2f}, {q['ci_high']:.2f}]"
+    dip_cell = f"{s['dip']['value']:.2f}" + (f" at {s['dip']['env_steps']:,}" if s["dip"]["value"] > 0 else "")
+    return [label, str(n), f"{s['start']:.2f}", final, final_iqm,
+            *(_steps_cell(s["steps_to"][str(t)], n) for t in THRESHOLDS), dip_cell,
+            "/".join(f"{v:,}" for v in s["env_steps"]), "/".join(map(str, s["eval_episodes"]))]
+
+
+def markdown(report: dict) -> str:
+    """report.md: one table per task with its plot."""
+    header = ["label", "seeds", "start", "final ± 95% CI", f"final IQM [95% CI] ({MIN_IQM_SEEDS}+ seeds)",
+              *(f"steps to {t:.0%} (seeds)" for t in THRESHOLDS), "dip", "env steps", "eval episodes"]
+    lines = [f"# {report['title']}", ""]
+    for task, entry in report["tasks"].items():
+        lines += [f"## {task}", "", f"![{task}]({entry['plot']})", "",
+                  "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(_row(label, s)) + " |" for label, s in entry["labels"].items()]
+        lines.append("")
+    lines.append("Success rates over seeds, each run interpolated onto a common grid up to the last env step every "
+                 "seed reached. start: mean at step 0 (the BC policy); final: each seed's last evaluation; steps to "
+                 "X%: first grid step where the mean curve reaches X% (seeds reaching it on their own); dip: start "
+                 "minus the minimum of the mean curve, and where it occurs.")
+    return "\n".join(lines) + "\n"
+
+
+def build_report(paths: list[Path | str], out: Path | str = "report", title: str | None = None,
+                 label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> tuple[dict, str]:
+    """Find the runs under `paths` and write <task>.png, report.md and report.json into `out`; returns the report
+    and its markdown."""
+    groups = group_runs(find_runs(paths, tuple(label_by), max_env_steps))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps, "tasks": {}}
+    for task, labels in groups.items():
+        summaries = {label: summarize(runs) for label, runs in labels.items()}
+        plot = plot_task(task, summaries, out / f"{task}.png", title)
+        report["tasks"][task] = {"plot": plot.name, "labels": summaries}
+    text = markdown(report)
+    (out / "report.md").write_text(text)
+    (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report, text

@@ -1,0 +1,165 @@
+"""`ogpo report`: closed-form statistics over seeds, curves on a common grid, grouping, and the CLI outputs."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ogpo import OGPOError
+from ogpo.cli import main
+from ogpo.config import build_config
+from ogpo.report import (
+    bootstrap_iqm_ci,
+    common_grid,
+    dip,
+    find_runs,
+    group_runs,
+    iqm,
+    steps_to_threshold,
+    summarize,
+    t_interval,
+)
+
+T_975 = {1: 12.706204736174707, 2: 4.302652729911275, 4: 2.7764451051977987}  # Student-t 97.5% quantiles by df
+
+# Two seeds with irregular eval steps (environments step in chunks), on the common grid 0, 2000, ..., 8000.
+SEED_A = ((0, 0.4), (2005, 0.2), (4021, 0.5), (6010, 0.8), (8003, 0.9))
+SEED_B = ((0, 0.4), (1990, 0.2), (3990, 0.5), (6000, 0.8), (8000, 0.8))
+
+
+def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None):
+    """A fine-tuning run directory in the layout RunDir writes: config.json, metrics.jsonl (+ sweep.json)."""
+    overrides = {"train.seed": seed, "train.eval_every": 2000, "train.env_steps": 8000, **(overrides or {})}
+    cfg = build_config("cpu", task="toy-pointmaze", algo=algo, overrides=overrides)
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(cfg.to_dict()))
+    rows = [{"phase": "critic_pretrain", "env_steps": 0, "time_s": 0.1, "critic/loss": 1.0}]
+    for i, (steps, success) in enumerate(evals):
+        if steps:  # a training row before each evaluation after the BC start
+            rows.append({"phase": "online", "env_steps": steps - 5, "time_s": i + 0.5, "train/success_rate": 0.0})
+        rows.append({"phase": "online", "env_steps": steps, "time_s": i + 1.0, "eval/success_rate": success,
+                     "eval/episodes": 64, "eval/return": success, "eval/length": 100.0})
+    (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    if sweep is not None:
+        (path / "sweep.json").write_text(json.dumps({"task": "toy-pointmaze", "method": algo, "seed": seed,
+                                                     "label": sweep, "overrides": overrides}))
+    return path
+
+
+def write_bc_run(path):
+    """A clip-BC pretraining run: evaluations, but no online ones."""
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(build_config("cpu", task="toy-pointmaze").to_dict()))
+    row = {"phase": "pretrain", "env_steps": 0, "time_s": 1.0, "bc_step": 250, "eval/success_rate": 0.3,
+           "eval/episodes": 50, "eval/return": 0.3, "eval/length": 90.0}
+    (path / "metrics.jsonl").write_text(json.dumps(row) + "\n")
+
+
+def lerp(x, x0, y0, x1, y1):
+    return y0 + (y1 - y0) * (x - x0) / (x1 - x0)
+
+
+def test_t_interval_is_the_closed_form_student_t():
+    mean, half = t_interval(np.array([0.2, 0.4, 0.6]))
+    assert mean == pytest.approx(0.4)
+    assert half == pytest.approx(T_975[2] * 0.2 / math.sqrt(3))
+    curves = np.array([[0.0, 0.2], [0.0, 0.4], [0.0, 0.6]])  # (S=3, G=2): per grid point
+    mean, half = t_interval(curves)
+    np.testing.assert_allclose(mean, [0.0, 0.4])
+    np.testing.assert_allclose(half, [0.0, T_975[2] * 0.2 / math.sqrt(3)])
+    assert t_interval(np.array([0.7]))[1] is None  # one seed: no band
+
+
+def test_iqm_is_the_mean_of_the_middle_half_with_a_deterministic_bootstrap():
+    values = np.array([0.0, 0.1, 0.5, 0.6, 0.7, 1.0, 0.2, 0.9])  # sorted middle four: 0.2, 0.5, 0.6, 0.7
+    assert iqm(values) == pytest.approx(0.5)
+    assert iqm(np.array([0.1, 0.3, 0.4, 0.5, 0.9])) == pytest.approx(0.4)  # 5 seeds: one trimmed at each end
+    low, high = bootstrap_iqm_ci(values)
+    assert low < 0.5 < high and (low, high) == bootstrap_iqm_ci(values)
+    assert bootstrap_iqm_ci(np.full(6, 0.25)) == pytest.approx((0.25, 0.25))
+
+
+def test_curves_on_the_common_grid_thresholds_and_dip(tmp_path):
+    runs = find_runs([write_run(tmp_path / "a", SEED_A, seed=0), write_run(tmp_path / "b", SEED_B, seed=1)])
+    s = summarize(sorted(runs, key=lambda r: r.seed))
+    grid = [0, 2000, 4000, 6000, 8000]
+    assert s["curve"]["env_steps"] == grid
+    a = [0.4, lerp(2000, 0, 0.4, 2005, 0.2), lerp(4000, 2005, 0.2, 4021, 0.5), lerp(6000, 4021, 0.5, 6010, 0.8),
+         lerp(8000, 6010, 0.8, 8003, 0.9)]
+    b = [0.4, lerp(2000, 1990, 0.2, 3990, 0.5), lerp(4000, 3990, 0.5, 6000, 0.8), 0.8, 0.8]
+    mean = (np.array(a) + np.array(b)) / 2
+    np.testing.assert_allclose(s["curve"]["mean"], mean)
+    assert mean[2] < 0.5 < mean[3] and mean[3] < 0.8 < mean[4]  # interpolation moves the crossings off 4000/6000
+    assert s["steps_to"]["0.5"] == {"env_steps": 6000, "seeds_reached": 2}
+    assert s["steps_to"]["0.8"] == {"env_steps": 8000, "seeds_reached": 2}
+    assert steps_to_threshold(np.array(grid), mean, 0.95) is None
+    assert s["start"] == pytest.approx(0.4)
+    assert s["dip"]["value"] == pytest.approx(0.4 - mean[1]) and s["dip"]["env_steps"] == 2000
+    assert dip(np.array([0, 1, 2]), np.array([0.5, 0.6, 0.7])) == (0.0, 0)  # never below the start
+    assert s["final"]["mean"] == pytest.approx(0.85)
+    assert s["final"]["ci"] == pytest.approx(T_975[1] * np.std([0.9, 0.8], ddof=1) / math.sqrt(2))
+    assert s["final_iqm"] is None  # fewer than 5 seeds
+    # The grid stops at the last step every seed reached.
+    assert common_grid([np.array([0, 2005, 3990]), np.array([0, 1990, 4021, 6000])], 2000).tolist() == [0, 2000]
+
+
+def test_runs_group_by_sweep_label_and_label_by(tmp_path):
+    write_run(tmp_path / "ppo0", SEED_A, seed=0)
+    write_run(tmp_path / "nested" / "ppo1", SEED_B, seed=1)
+    write_run(tmp_path / "bon0", SEED_A, seed=0, overrides={"actor.extraction": "best_of_n"})
+    write_run(tmp_path / "sweep" / "dppo0", SEED_B, algo="dppo", seed=0, sweep="dppo long")
+    write_bc_run(tmp_path / "bc")
+    with pytest.raises(OGPOError, match="both seed 0 of 'ogpo\\+'.*--label-by"):
+        group_runs(find_runs([tmp_path]))
+    runs = find_runs([tmp_path, tmp_path / "ppo0"], ("actor.extraction",))  # overlapping paths count once
+    labels = {label: [r.seed for r in group] for label, group in group_runs(runs)["toy-pointmaze"].items()}
+    assert labels == {"dppo long actor.extraction=ppo": [0], "ogpo+ actor.extraction=best_of_n": [0],
+                      "ogpo+ actor.extraction=ppo": [0, 1]}
+    with pytest.raises(OGPOError, match="actor.nope"):
+        find_runs([tmp_path], ("actor.nope",))
+
+
+def test_cli_writes_plot_markdown_and_json(tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    for seed in range(5):
+        evals = [(s + int(rng.integers(0, 30)) * (s > 0), float(v)) for s, v in
+                 zip(range(0, 8001, 2000), np.clip([0.4, 0.3, 0.6, 0.8, 0.9] + rng.normal(0, 0.05, 5), 0, 1))]
+        write_run(tmp_path / "runs" / f"ogpo+-{seed}", evals, seed=seed)
+    write_run(tmp_path / "runs" / "dppo-0", SEED_A, algo="dppo", seed=0)
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--title", "toy sweep"]) == 0
+    assert (out / "toy-pointmaze.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (out / "report.md").read_text()
+    assert capsys.readouterr().out == text
+    assert text.startswith("# toy sweep") and "![toy-pointmaze](toy-pointmaze.png)" in text
+    report = json.loads((out / "report.json").read_text())
+    labels = report["tasks"]["toy-pointmaze"]["labels"]
+    assert labels["ogpo+"]["seeds"] == [0, 1, 2, 3, 4] and labels["dppo"]["seeds"] == [0]
+    final = labels["ogpo+"]["final"]
+    assert final["mean"] == pytest.approx(np.mean(final["values"]))
+    assert final["ci"] == pytest.approx(T_975[4] * np.std(final["values"], ddof=1) / math.sqrt(5))
+    assert labels["ogpo+"]["final_iqm"]["iqm"] == pytest.approx(np.mean(np.sort(final["values"])[1:4]))
+    assert labels["dppo"]["final_iqm"] is None and labels["dppo"]["curve"]["ci_low"] is None
+    row = next(line for line in text.splitlines() if line.startswith("| ogpo+ |"))
+    assert f"{final['mean']:.2f} ± {final['ci']:.2f}" in row and "| 8,000 | 64 |" in row
+    dppo_row = next(line for line in text.splitlines() if line.startswith("| dppo |"))
+    assert "| 1 | 0.40 | 0.90 | — |" in dppo_row
+
+
+def test_no_runs_is_a_clear_error(tmp_path, capsys):
+    write_bc_run(tmp_path / "bc")  # only a pretraining run: nothing to report
+    with pytest.raises(OGPOError, match=f"no fine-tuning runs .* under {tmp_path}"):
+        find_runs([tmp_path])
+    assert main(["report", str(tmp_path), "--out", str(tmp_path / "report")]) == 2
+    assert str(tmp_path) in capsys.readouterr().err and not (tmp_path / "report").exists()
+
+
+def test_max_env_steps_compares_runs_of_different_lengths_at_one_budget(tmp_path):
+    write_run(tmp_path / "a", SEED_A, seed=0)
+    write_run(tmp_path / "b", SEED_B, seed=1)
+    runs = find_runs([tmp_path], max_env_steps=4021)
+    s = summarize(sorted(runs, key=lambda r: r.seed))
+    assert s["curve"]["env_steps"] == [0, 2000]  # seed B's last evaluation within the budget is at 3990
+    assert s["final"]["values"] == [0.5, 0.5]  # each seed's last evaluation at or below 4021
+    assert s["env_steps"] == [4021]
