@@ -216,7 +216,9 @@ def plot_task(task: str, labels: dict[str, dict], path: Path, title: str | None 
         curve = summary["curve"]
         (line,) = ax.plot(curve["env_steps"], curve["mean"], label=f"{label} (n={len(summary['seeds'])})")
         if curve["ci_low"] is not None:
-            ax.fill_between(curve["env_steps"], curve["ci_low"], curve["ci_high"], color=line.get_color(), alpha=0.2)
+            # Drawn within [0, 1], where success rates live (the table keeps the unclipped t interval).
+            ax.fill_between(curve["env_steps"], np.clip(curve["ci_low"], 0, 1), np.clip(curve["ci_high"], 0, 1),
+                            color=line.get_color(), alpha=0.2)
     for threshold in THRESHOLDS:
         ax.axhline(threshold, color="gray", linestyle=":", linewidth=1)
     ax.set_xlabel("env steps")
