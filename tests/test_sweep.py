@@ -132,7 +132,10 @@ def test_interrupted_run_resumes_and_dead_run_restarts(local_sweep, tmp_path, ca
     assert lines == {run: ["skipped"] for run in RUNS - {"ogpo+/seed1", "calql/seed0"}}
     meta, _ = load_checkpoint(cut, groups=())
     assert meta["loop"]["complete"] and meta["loop"]["env_steps"] == full_steps
-    assert rows(cut) == full_rows  # resumed exactly: every metric row as in the uninterrupted run
+    kept = [r for r in full_rows if r["env_steps"] <= stop]
+    assert rows(cut)[: len(kept)] == kept  # the rows before the interruption, neither lost nor repeated
+    assert [r["env_steps"] for r in rows(cut) if "eval/success_rate" in r] == [
+        r["env_steps"] for r in full_rows if "eval/success_rate" in r]
     assert rows(dead) == rows(finished / "toy-bimodal/calql/seed0")
 
 

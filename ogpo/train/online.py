@@ -208,10 +208,8 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 if state.env_steps >= t.env_steps:
                     break  # the final checkpoint follows the final evaluation below
                 log_train()
-                # Advance the cadence first: the checkpoint records it, and a resumed run must not checkpoint again.
-                while state.next_checkpoint <= state.env_steps:
-                    state.next_checkpoint += t.checkpoint_every
                 checkpoint()
+                state.next_checkpoint += t.checkpoint_every
                 draining = False
                 envs.start()
                 if stop_after_env_steps is not None and state.env_steps >= stop_after_env_steps:
