@@ -46,8 +46,8 @@ def compile_networks(algo: "Algorithm", how: str) -> None:
     """Compile every policy and critic network of `algo` in place (`train.compile`).
 
     `nn.Module.compile` keeps parameter names, so checkpoints, EMA updates and optimisers are unaffected. A call
-    site whose shapes change (acting on however many envs finished their chunk) is recompiled once with dynamic
-    shapes, so each site costs at most two compilations.
+    site whose batch size changes (acting on however many envs finished their chunk) is recompiled with dynamic
+    shapes; past torch's recompile limit (EXPO's candidate shapes reach it) a site falls back to eager.
     "cudagraphs" is inductor's reduce-overhead mode: it also captures CUDA graphs, which removes the per-kernel
     launch cost that dominates these small MLPs on a GPU.
     """
