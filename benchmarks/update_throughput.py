@@ -428,9 +428,10 @@ def run_preset(preset: str, args: argparse.Namespace, device: torch.device) -> d
     return summary
 
 
-def build(preset: str, algo: str, device: torch.device, compile_mode: str = "none"):
+def build(preset: str, algo: str, device: torch.device, compile_mode: str = "none", overrides: dict | None = None):
     torch.manual_seed(0)
-    cfg = build_config(preset, task=TASK, algo=algo, overrides={"train.device": device.type, "train.compile": compile_mode})
+    cfg = build_config(preset, task=TASK, algo=algo, overrides={"train.device": device.type, "train.compile": compile_mode,
+                                                                 **(overrides or {})})
     built = make_algorithm(make_policy(OBS_DIM, ACT_DIM, cfg.policy), cfg, device=str(device))
     return built, fill_replay(device, built)
 
@@ -487,6 +488,37 @@ def run_compile(preset: str, modes: list[str], device: torch.device, repeats: in
     return rows
 
 
+# The recipe before ogpo matched the authors' code (one SDE sample per chunk, half success-buffer critic batches),
+# the authors' recipe, and the authors' recipe with bf16 hidden layers (`train.precision`).
+STEP_VARIANTS: dict[str, dict] = {
+    "legacy recipe, fp32": {"actor.act_best_of_n": 1, "critic.success_batch": "half"},
+    "authors' recipe, fp32": {},
+    "authors' recipe, bf16": {"train.precision": "bf16"},
+}
+
+
+def run_env_step(preset: str, device: torch.device, repeats: int, warmup: int) -> list[dict]:
+    """Learner cost per env step of OGPO+ at `preset`: train.utd critic and actor updates plus acting, where one
+    `act` call on train.num_envs observations serves num_envs * H env steps, for each of STEP_VARIANTS."""
+    print(f"\n=== learner cost per env step, preset {preset}, ogpo+: medians over {repeats} rounds after {warmup} ===")
+    rows = []
+    for label, overrides in STEP_VARIANTS.items():
+        algo, replay = build(preset, "ogpo+", device, overrides=overrides)
+        ms = update_medians(algo, replay, device, repeats, warmup)
+        t, horizon = algo.cfg.train, algo.policy.horizon
+        obs = replay.sample_obs(t.num_envs)
+        act_ms = median_time(lambda: algo.act(obs, "sde"), device, repeats, warmup) * 1e3
+        per_step = t.utd * (ms["critic"] + ms["actor"] / t.actor_update_every) + act_ms / (t.num_envs * horizon)
+        rows.append({"variant": label, "critic_ms": round(ms["critic"], 3), "actor_ms": round(ms["actor"], 3),
+                     "act_ms": round(act_ms, 3), "ms_per_env_step": round(per_step, 3)})
+    base = rows[0]["ms_per_env_step"]
+    print(f"  {'variant':<24}{'critic ms':>11}{'actor ms':>10}{'act ms':>9}{'ms / env step':>15}{'vs legacy':>11}")
+    for r in rows:
+        print(f"  {r['variant']:<24}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['act_ms']:>9.2f}"
+              f"{r['ms_per_env_step']:>15.2f}{base / r['ms_per_env_step']:>10.2f}x")
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--presets", default="cpu,paper", help="comma-separated presets (default cpu,paper)")
@@ -495,8 +527,9 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=None, help=f"untimed calls first (default {DEFAULT_WARMUP})")
     parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 keeps torch's default)")
-    parser.add_argument("--sections", default="core,methods,compile",
-                        help="core: OGPO+ breakdown vs matmul speed; methods: every method; compile: eager vs compiled")
+    parser.add_argument("--sections", default="core,methods,compile,step",
+                        help="core: OGPO+ breakdown vs matmul speed; methods: every method; compile: eager vs compiled; "
+                             "step: learner cost per env step, legacy vs authors' recipe, fp32 vs bf16")
     parser.add_argument("--methods", default="all", help="comma-separated methods for --sections methods (default all)")
     parser.add_argument("--verify-flops", action="store_true",
                         help="also count GEMM FLOPs of one update with torch's FlopCounterMode")
@@ -530,6 +563,8 @@ def main() -> None:
             summary["methods"] = run_methods(preset, methods, device, repeats, warmup)
         if "compile" in sections:
             summary["compile"] = run_compile(preset, modes, device, repeats, max(warmup, 3))
+        if "step" in sections:
+            summary["env_step"] = run_env_step(preset, device, repeats, warmup)
         summaries.append(summary)
     if args.peak_tflops > 0:
         for s in summaries:

@@ -34,13 +34,19 @@ class PolicyConfig:
     sigma: float = 0.05
     """Tapered SDE noise level: per-step std is sigma*sqrt(1-t_k)."""
     clip_intermediate: bool = True
-    """Clip every denoising step's mean to [-1, 1] (reference default)."""
+    """Clip every SDE step's mean to [-1, 1] (reference default)."""
+    clip_ode: bool = False
+    """Also clip every intermediate ODE step to [-1, 1]; the authors run the ODE unclipped (only the final action is)."""
     noise_clip: float = 3.0
     """Clip SDE noise draws to +-this many stds (0 disables)."""
     normalize_log_prob: bool = True
     """Divide chain log-probs by K*D (per-dim, per-step ratio); false gives the paper's plain product."""
     min_std: float = 0.1
     """Lower clip of the diffusion step std for sampling and log-probs (DPPO)."""
+    obs_norm: str = "none"
+    """Observation normalisation fit on the demos at BC time: none (raw, authors), std (mean/std) or minmax ([-1, 1])."""
+    obs_clip: float = 0.0
+    """Clip normalised observations to +-this (0: no clip), so states far off the demos stay bounded inputs."""
 
 
 @dataclass
@@ -67,6 +73,8 @@ class CriticConfig:
     """How TD targets and actor scores combine the ensemble: mean or min."""
     target_sample_mode: str = "sde"
     """How the EMA actor samples next actions for TD targets: sde or ode."""
+    success_batch: str = "extra"
+    """With actor.critic_on_success: extra (a second full TD update on a success batch, authors) or half (half of each batch)."""
 
 
 @dataclass
@@ -102,7 +110,13 @@ class ActorConfig:
     bc_batch_size: int = 256
     """Success-buffer transitions per cloning term."""
     critic_on_success: bool = False
-    """Draw half of each critic batch from the success buffer once it has data (OGPO+)."""
+    """Train the critics on success-buffer batches too (OGPO+), as critic.success_batch says."""
+    success_min_steps: int = -1
+    """The success buffer feeds cloning and critic batches once it holds this many steps; -1: bc_batch_size*UTD+H (authors)."""
+    act_best_of_n: int = 8
+    """Rollout chunks are the best of this many EMA-actor SDE samples under the target critic (authors: 8; 1: one sample)."""
+    act_heads: int = 2
+    """Best-of-N ranks by the min over this many target heads drawn per candidate (authors' subsample_bon: 2; 0: all)."""
 
 
 @dataclass
@@ -161,6 +175,12 @@ class TrainConfig:
     """Worker processes stepping the envs: -1 auto (one per core for slow simulators such as robosuite), 0 none."""
     eval_mode: str = "ode"
     """Sampling used by evaluation: ode or sde."""
+    eval_policy: str = "online"
+    """Network OGPO's evaluation samples: online (the actor being trained, authors) or ema (the target that acts)."""
+    eval_acting: bool = True
+    """Also evaluate the rollout acting rule (best-of-N SDE under the critic) as eval_acting/* metrics (authors)."""
+    success_bonus: float = 0.0
+    """Reward added on a step that reaches success and ends the episode, online and in demos (authors' robomimic: 5)."""
     checkpoint_every: int = 50_000
     """Environment steps between checkpoints (each at an episode boundary of every env)."""
     keep_checkpoints: int = 2
@@ -169,6 +189,8 @@ class TrainConfig:
     """Environment steps between training-metric rows."""
     threads: int = 0
     """torch CPU threads (0 keeps torch's default)."""
+    precision: str = "fp32"
+    """Hidden layers of policy and critic networks in fp32 or bf16 (outputs, log-probs and losses stay fp32)."""
     compile: str = "none"
     """Compile the policy and critic networks: none (eager), inductor (torch.compile), cudagraphs (also CUDA graphs; CUDA only)."""
 
@@ -372,6 +394,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "critic.batch_size": 256, "critic.tau": 0.05,
         "pretrain.max_steps": 20_000, "pretrain.lr": 1e-4, "pretrain.eval_every": 250, "pretrain.eval_episodes": 50,
         "pretrain.num_demos": 100,
+        # Bounded inputs off the demo manifold (measured on lift, README "where ogpo differs from the authors").
+        "policy.obs_norm": "minmax", "policy.obs_clip": 2.0,
     },
 }
 
@@ -405,6 +429,8 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
+    "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
+    "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16"),
     "actor.advantage": ("vanilla", "conservative"),
     "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),

@@ -13,6 +13,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ogpo.config import CriticConfig
+from ogpo.policies.base import HiddenAutocast
 
 
 class EnsembleLinear(nn.Module):
@@ -36,7 +37,7 @@ class EnsembleLayerNorm(nn.Module):
         return torch.addcmul(self.bias, F.layer_norm(x, x.shape[-1:]), self.weight)
 
 
-class CriticEnsemble(nn.Module):
+class CriticEnsemble(HiddenAutocast):
     def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig):
         super().__init__()
         self.num_heads = cfg.num_critics
@@ -54,7 +55,9 @@ class CriticEnsemble(nn.Module):
     def forward(self, obs: Tensor, actions: Tensor) -> Tensor:
         """obs [N, O], actions [N, D] -> Q [M, N]."""
         x = torch.cat([obs, actions], dim=-1)
-        return self.net(x.expand(self.num_heads, *x.shape)).squeeze(-1)
+        with self.hidden_precision(x.device):
+            hidden = self.net[:-1](x.expand(self.num_heads, *x.shape))
+        return self.net[-1](hidden.float()).squeeze(-1)
 
 
 def aggregate(q: Tensor, how: str) -> Tensor:
@@ -64,6 +67,28 @@ def aggregate(q: Tensor, how: str) -> Tensor:
     if how == "min":
         return q.min(0).values
     raise ValueError(f"unknown ensemble aggregation {how!r}")
+
+
+def random_head_min(q: Tensor, num_heads: int, generator: torch.Generator | None = None) -> Tensor:
+    """q [M, B, N] -> [B, N]: for every (state, candidate) the min over `num_heads` heads drawn at random with
+    replacement (the authors' `subsample_bon`); `num_heads` <= 0 takes the min over all heads."""
+    if num_heads <= 0:
+        return q.min(0).values
+    device = generator.device if generator is not None else q.device
+    heads = torch.randint(q.shape[0], (num_heads, *q.shape[1:]), generator=generator, device=device).to(q.device)
+    return q.gather(0, heads).min(0).values
+
+
+def score_candidates(critic: nn.Module, obs: Tensor, candidates: Tensor) -> Tensor:
+    """Per-head values q [M, B, N] of candidate chunks [B, N, D] for obs [B, O], in one ensemble call."""
+    batch, num, dim = candidates.shape
+    q = critic(obs.repeat_interleave(num, 0), candidates.reshape(batch * num, dim))
+    return q.view(-1, batch, num)
+
+
+def pick(candidates: Tensor, index: Tensor) -> Tensor:
+    """candidates [B, N, D], index [B] -> [B, D]."""
+    return candidates[torch.arange(candidates.shape[0], device=candidates.device), index]
 
 
 def td_target(reward_sum: Tensor, bootstrap: Tensor, next_q: Tensor, how: str) -> Tensor:

@@ -8,7 +8,8 @@ import torch
 from torch import nn
 
 from ogpo.algos import ALGORITHMS, make_algorithm
-from ogpo.algos.sac import TanhGaussian, ensemble_value, score_candidates, select_heads
+from ogpo.algos.sac import TanhGaussian, ensemble_value, select_heads
+from ogpo.critics import score_candidates
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import ALGO_PRESETS, build_config
 from ogpo.envs.registry import get_task
@@ -255,9 +256,11 @@ def test_dsrl_stays_inside_the_base_policys_support_on_toy_bimodal():
     """Behaviour: a weak BC start, a critic trained on uniform actions (it sees the optima), yet DSRL's actions
     remain among the base policy's samples, and no noise in the box reaches a successful action."""
     torch.manual_seed(0)
+    # The set-up needs a base whose ODE samples miss the optima; clipping every ODE step keeps this short BC
+    # narrow enough (unclipped, its tails reach within 0.04 of them).
     cfg = build_config("cpu", task="toy-bimodal", algo="dsrl", overrides={
         "policy.hidden_dim": 64, "policy.num_layers": 2, "critic.hidden_dim": 64, "critic.num_layers": 2,
-        "critic.num_critics": 2, "critic.batch_size": 64})
+        "critic.num_critics": 2, "critic.batch_size": 64, "policy.clip_ode": True})
     policy = make_policy(1, 2, cfg.policy)
     demos = torch.as_tensor(bimodal_expert(2000, 0).actions)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-3)

@@ -171,10 +171,10 @@ def test_clip_intermediate_clips_predicted_x0():
     with torch.no_grad():
         for k in range(5):
             policy.cfg.clip_intermediate = False
-            x0_raw, _ = policy.predict_x0(x, k, obs)
+            x0_raw, _ = policy.predict_x0(x, k, obs, clip=False)
             mean_raw = policy.step_mean(x, k, obs, stochastic=True)
             policy.cfg.clip_intermediate = True
-            x0, eps = policy.predict_x0(x, k, obs)
+            x0, eps = policy.predict_x0(x, k, obs, clip=True)
             torch.testing.assert_close(x0, x0_raw.clamp(-1, 1))
             # eps_hat stays consistent with the clipped x0_hat (x_t = sqrt(abar) x0 + sqrt(1-abar) eps).
             torch.testing.assert_close(policy.sqrt_abar[k] * x0 + policy.sqrt_one_minus_abar[k] * eps, x,

@@ -187,6 +187,15 @@ def test_step_mean_closed_form():
         unclipped = policy.step_mean(x, 2, obs, stochastic=True)
     assert unclipped.abs().max() > 1.0  # the test exercises the clip
     torch.testing.assert_close(clipped, unclipped.clamp(-1, 1))
+    # ODE steps follow `clip_ode` alone (the authors evaluate the ODE unclipped), whatever `clip_intermediate` says.
+    policy.cfg.clip_intermediate = True
+    with torch.no_grad():
+        policy.cfg.clip_ode = False
+        ode_free = policy.step_mean(x, 2, obs, stochastic=False)
+        policy.cfg.clip_ode = True
+        ode_clipped = policy.step_mean(x, 2, obs, stochastic=False)
+    assert ode_free.abs().max() > 1.0
+    torch.testing.assert_close(ode_clipped, ode_free.clamp(-1, 1))
 
 
 def test_sde_step_std_is_tapered():

@@ -362,8 +362,9 @@ def test_critic_on_success_draws_half_the_batch_from_successful_episodes():
         replay.add(torch.tensor([0]), torch.tensor([[float(t)]]), torch.zeros(1, 2), -torch.ones(1),
                    torch.tensor([end and t == 19]), torch.tensor([end and t == 9]), torch.tensor([[t + 1.0]]),
                    torch.tensor([t == 19]))
-    on = tiny_algo(**{"actor.critic_on_success": True, "critic.batch_size": 64})
-    off = tiny_algo(**{"actor.critic_on_success": False, "critic.batch_size": 64})
+    half = {"critic.success_batch": "half", "actor.success_min_steps": 1, "critic.batch_size": 64}
+    on = tiny_algo(**{"actor.critic_on_success": True, **half})
+    off = tiny_algo(**{"actor.critic_on_success": False, **half})
     torch.manual_seed(0)
     batch_on = on.sample_critic_batch(replay).obs[:, 0]
     batch_off = off.sample_critic_batch(replay).obs[:, 0]

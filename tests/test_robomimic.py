@@ -17,7 +17,7 @@ from ogpo.envs.robomimic import default_env_args
 from ogpo.envs.vector import VecEnv
 from ogpo.utils import task_metadata
 
-SIZES = {"lift": (19, 7, 300), "can": (23, 7, 300), "square": (23, 7, 400), "tool_hang": (53, 7, 700),
+SIZES = {"lift": (19, 7, 300), "can": (23, 7, 300), "square": (23, 7, 400), "tool_hang": (53, 7, 1000),
          "transport": (59, 14, 800)}
 
 

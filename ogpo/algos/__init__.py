@@ -16,6 +16,7 @@ from ogpo.algos.qc import QC
 from ogpo.algos.wsrl import WSRL
 from ogpo.config import RunConfig
 from ogpo.policies import GenerativePolicy
+from ogpo.policies.base import set_hidden_precision
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,8 @@ def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu"
     if kind not in ALGORITHMS[name].policies:
         raise OGPOError(f"--algo {name} does not take a {kind} policy; it accepts {', '.join(ALGORITHMS[name].policies)}")
     algo = ALGORITHMS[name].cls(policy, cfg, device)
+    for module in algo.modules().values():
+        set_hidden_precision(module, cfg.train.precision)
     compile_networks(algo, cfg.train.compile)
     return algo
 

@@ -13,7 +13,7 @@ from torch import Tensor
 from ogpo import OGPOError
 from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
-from ogpo.critics import CriticEnsemble, critic_loss, ema_update, td_target
+from ogpo.critics import CriticEnsemble, critic_loss, ema_update, pick, random_head_min, score_candidates, td_target
 from ogpo.policies import GenerativePolicy
 from ogpo.policies.base import ConditionalMLP
 
@@ -74,7 +74,9 @@ class Algorithm:
     """
 
     acts_with_policy_target = True
-    """`act` is the EMA policy's sampler, so a checkpoint's `policy_target` alone reproduces the acting policy."""
+    """`act` samples the EMA policy (best-of-N under the critic when `actor.act_best_of_n` > 1) and evaluation
+    samples a GCP alone (`train.eval_policy`), so a checkpoint's policy network reproduces the evaluated policy.
+    False for methods that act and are evaluated through more than a GCP (noise or edit policies, DPPO)."""
 
     def __init__(self, policy: GenerativePolicy, cfg: RunConfig, device: torch.device | str = "cpu"):
         self.cfg, self.device = cfg, torch.device(device)
@@ -91,8 +93,22 @@ class Algorithm:
 
     @torch.no_grad()
     def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
-        """Normalised obs [n, O] -> normalised action chunks [n, D] from the EMA (old) policy."""
-        return self.policy_target.sample(obs, mode, generator)
+        """Normalised obs [n, O] -> normalised action chunks [n, D] from the EMA (old) policy: the best of
+        `actor.act_best_of_n` samples under the target critic, each ranked by the min over `actor.act_heads`
+        randomly drawn heads (the authors' best_of_n with subsample_bon), in one batched chain and critic call."""
+        a = self.cfg.actor
+        if a.act_best_of_n <= 1:
+            return self.policy_target.sample(obs, mode, generator)
+        candidates = self.policy_target.sample_chain(obs, a.act_best_of_n, mode, generator, with_log_prob=False).actions
+        q = random_head_min(score_candidates(self.critic_target, obs, candidates), a.act_heads, generator)  # [n, N]
+        return pick(candidates, q.argmax(-1))
+
+    def evaluation_policy(self) -> GenerativePolicy | "Algorithm":
+        """What the main evaluation samples: the online or EMA GCP (`train.eval_policy`), or for methods that act
+        through more than a GCP the method itself (as it acts)."""
+        if not self.acts_with_policy_target:
+            return self
+        return self.policy if self.cfg.train.eval_policy == "online" else self.policy_target
 
     def observe(self, chunk: "ChunkSteps") -> None:
         """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
@@ -111,18 +127,45 @@ class Algorithm:
         next_actions = self.policy_target.sample(next_obs, c.target_sample_mode)
         return self.critic_target(next_obs, next_actions), c.target_aggregation
 
-    def sample_critic_batch(self, replay: ReplayBuffer) -> SequenceBatch:
-        """Replay batch; with `critic_on_success` (OGPO+) half of it comes from the success buffer once it has data."""
+    @property
+    def success_min_steps(self) -> int:
+        """Successful steps the success buffer needs before it is used: `actor.success_min_steps`, or with -1 the
+        authors' rule, one success batch per update at the UTD ratio plus one chunk (paper preset: 256*1+4)."""
+        a = self.cfg.actor
+        if a.success_min_steps >= 0:
+            return max(1, a.success_min_steps)
+        return math.ceil(a.bc_batch_size * self.cfg.train.utd) + self.policy.horizon
+
+    def success_ready(self, replay: ReplayBuffer) -> bool:
+        return replay.num_successful >= self.success_min_steps
+
+    def critic_uses_success(self, replay: ReplayBuffer, how: str) -> bool:
         c = self.cfg.critic
-        if not (self.cfg.actor.critic_on_success and replay.num_successful):
+        return self.cfg.actor.critic_on_success and c.success_batch == how and self.success_ready(replay)
+
+    def sample_critic_batch(self, replay: ReplayBuffer) -> SequenceBatch:
+        """Replay batch; with `critic.success_batch` half (and OGPO+'s critic_on_success) half of it comes from
+        the success buffer once that is ready."""
+        c = self.cfg.critic
+        if not self.critic_uses_success(replay, "half"):
             return replay.sample(c.batch_size, self.policy.horizon, c.discount)
         half = c.batch_size // 2
         return concat_batches(replay.sample(c.batch_size - half, self.policy.horizon, c.discount),
                               replay.sample(half, self.policy.horizon, c.discount, successful_only=True))
 
     def update_critic(self, replay: ReplayBuffer) -> dict[str, float]:
+        """One TD step on `sample_critic_batch`; with `critic.success_batch` extra, a second full TD step on a
+        success-buffer batch once it is ready (the authors' use_success_buffer_q; only the first is logged)."""
         c = self.cfg.critic
-        batch = self.sample_critic_batch(replay)
+        metrics = self.td_step(self.sample_critic_batch(replay))
+        if self.critic_uses_success(replay, "extra"):
+            self.td_step(replay.sample(c.batch_size, self.policy.horizon, c.discount, successful_only=True))
+        self.critic_updates += 1
+        return metrics
+
+    def td_step(self, batch: SequenceBatch) -> dict[str, Tensor]:
+        """One TD gradient step of the critics on `batch`, then the target EMA."""
+        c = self.cfg.critic
         with torch.no_grad():
             next_q, how = self.target_next_q(batch.next_obs)
             target = td_target(batch.reward_sum, batch.bootstrap, next_q, how)
@@ -133,7 +176,6 @@ class Algorithm:
         loss.backward()
         self.critic_opt.step()
         ema_update(self.critic_target, self.critic, c.tau)
-        self.critic_updates += 1
         return {"critic/loss": loss.detach(), "critic/q_mean": q.detach().mean(), "critic/target_mean": target.mean()}
 
     def actor_step(self, loss: Tensor) -> Tensor:

@@ -223,7 +223,8 @@ class CalQL(OGPO):
 
     def sample_mixed_batch(self, replay: CalibratedReplayBuffer) -> tuple[SequenceBatch, Tensor]:
         """mixing_ratio of the batch from the demonstration row (the last one), the rest from the online rows, with
-        half of that from the online success buffer when `actor.critic_on_success` (OGPO+) and it has data."""
+        half of that from the online success buffer when `actor.critic_on_success` (OGPO+) and it is ready
+        (`actor.success_min_steps`); Cal-QL mixes success steps in as this half batch whatever `critic.success_batch`."""
         c, h = self.cfg.critic, self.policy.horizon
         offline = torch.zeros(replay.num_rows, dtype=torch.bool, device=replay.device)
         offline[-1] = True
@@ -231,7 +232,8 @@ class CalQL(OGPO):
         num_offline = round(c.batch_size * self.cfg.calql.mixing_ratio)
         num_online = c.batch_size - num_offline
         parts = [replay.sample_calibrated(num_offline, h, c.discount, rows=offline)] if num_offline else []
-        if self.cfg.actor.critic_on_success and replay.num_successful_in(online) and num_online > 1:
+        ready = replay.num_successful_in(online) >= self.success_min_steps
+        if self.cfg.actor.critic_on_success and ready and num_online > 1:
             half = num_online // 2
             parts += [replay.sample_calibrated(num_online - half, h, c.discount, rows=online),
                       replay.sample_calibrated(half, h, c.discount, successful_only=True, rows=online)]

@@ -27,13 +27,7 @@ import torch
 from torch import Tensor
 
 from ogpo.algos.base import check_finite
-from ogpo.algos.sac import (
-    OffPolicyBaseline,
-    SACTrainer,
-    TanhGaussian,
-    ensemble_value,
-    select_heads,
-)
+from ogpo.algos.sac import OffPolicyBaseline, SACTrainer, TanhGaussian, ensemble_value, select_heads
 from ogpo.buffers import ReplayBuffer
 from ogpo.critics import CriticEnsemble, critic_loss
 

@@ -21,17 +21,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from ogpo.algos.sac import (
-    OffPolicyBaseline,
-    SACTrainer,
-    TanhGaussian,
-    ensemble_value,
-    pick,
-    score_candidates,
-    select_heads,
-)
+from ogpo.algos.sac import OffPolicyBaseline, SACTrainer, TanhGaussian, ensemble_value, select_heads
 from ogpo.buffers import ReplayBuffer
-from ogpo.critics import aggregate
+from ogpo.critics import aggregate, pick, score_candidates
 from ogpo.policies import GenerativePolicy
 
 

@@ -77,10 +77,10 @@ class OGPO(Algorithm):
         return loss, stats
 
     def success_bc_loss(self, replay: ReplayBuffer) -> Tensor:
-        """OGPO+ cloning term on success-buffer chunks (replay chunks while no episode has succeeded yet)."""
+        """OGPO+ cloning term on success-buffer chunks (replay chunks until the success buffer is ready)."""
         a = self.cfg.actor
         batch = replay.sample(a.bc_batch_size, self.policy.horizon, self.cfg.critic.discount,
-                              successful_only=replay.num_successful > 0)
+                              successful_only=self.success_ready(replay))
         return self.policy.bc_loss(batch.obs, batch.actions)
 
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:

@@ -14,9 +14,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-from ogpo.algos.sac import OffPolicyBaseline, pick, score_candidates
+from ogpo.algos.sac import OffPolicyBaseline
 from ogpo.buffers import ReplayBuffer
-from ogpo.critics import aggregate
+from ogpo.critics import aggregate, pick, score_candidates
 
 
 class QC(OffPolicyBaseline):

@@ -3,8 +3,8 @@
 - `OffPolicyBaseline`: the shared TD critic update with one overridable hook, `target_next_q`, that says which
   next action a' bootstraps the target (the base class always samples a' from the EMA actor), plus extra
   networks and optimisers registered once so checkpoints and resume cover them.
-- Ranking candidate action chunks by Q: `score_candidates`, `select_heads` / `ensemble_value` (the REDQ-style
-  min over a random subset of heads that DSRL's and EXPO's code use), and `pick`.
+- Ranking candidate action chunks by Q: `select_heads` / `ensemble_value` (the REDQ-style min over a random
+  subset of heads that DSRL's and EXPO's code use); `score_candidates` and `pick` live in `critics.py`.
 - A tanh-Gaussian SAC head (`TanhGaussian`) with its auto-tuned entropy temperature, and `SACTrainer`, which
   takes one actor step and one temperature step (DSRL's noise policy, EXPO's edit policy).
 """
@@ -25,13 +25,6 @@ from ogpo.policies.base import gaussian_log_prob, mlp
 # Ranking candidates by Q
 
 
-def score_candidates(critic: nn.Module, obs: Tensor, candidates: Tensor) -> Tensor:
-    """Per-head values q [M, B, N] of candidate chunks [B, N, D] for obs [B, O], in one ensemble call."""
-    batch, num, dim = candidates.shape
-    q = critic(obs.repeat_interleave(num, 0), candidates.reshape(batch * num, dim))
-    return q.view(-1, batch, num)
-
-
 def select_heads(q: Tensor, num_min_qs: int, how: str, generator: torch.Generator | None = None) -> tuple[Tensor, str]:
     """Heads to aggregate and how: `num_min_qs` > 0 draws that many heads at random and takes their min (REDQ
     subset, as DSRL's and EXPO's code do; all heads when the ensemble is not larger); 0 keeps every head, `how`."""
@@ -47,11 +40,6 @@ def select_heads(q: Tensor, num_min_qs: int, how: str, generator: torch.Generato
 def ensemble_value(q: Tensor, num_min_qs: int, how: str, generator: torch.Generator | None = None) -> Tensor:
     """q [M, ...] -> [...] by `select_heads`."""
     return aggregate(*select_heads(q, num_min_qs, how, generator))
-
-
-def pick(candidates: Tensor, index: Tensor) -> Tensor:
-    """candidates [B, N, D], index [B] -> [B, D]."""
-    return candidates[torch.arange(candidates.shape[0], device=candidates.device), index]
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -4,7 +4,8 @@ The environment is the one robomimic's data sets were recorded in: the Panda arm
 controller at 20 Hz, with the observation robomimic builds for low-dim policies, i.e. the concatenation (in this
 order) of `robot0_eef_pos` (3), `robot0_eef_quat` (4), `robot0_gripper_qpos` (2), for `transport` the same three
 for `robot1`, and `object` (robosuite's `object-state`). The reward is -1 per step until the task's success check
-holds and 0 on that step, which ends the episode; episode limits are the papers' (300/300/400/700/800).
+holds and 0 on that step, which ends the episode; the task defaults add the authors' +5 on it
+(`train.success_bonus`). Episode limits are the authors' (300/300/400/1000/800; robomimic's tool_hang: 700).
 
 A robomimic hdf5 file stores the environment it was recorded in as `env_args` (JSON: `env_name`, `type`,
 `env_kwargs`). `Task.with_env_meta(env_args)` rebuilds the task from it, converting robosuite-1.4 controller
@@ -53,15 +54,16 @@ class _Spec:
     goal: str
     """What success means, for the task's reward description."""
     dataset: str
-    """robomimic's proficient-human low-dim file, relative to a robomimic `datasets/` root."""
+    """The robomimic low-dim file the authors train on, relative to a robomimic `datasets/` root."""
     extra_kwargs: tuple[tuple[str, Any], ...] = ()
 
 
 _TASKS: dict[str, _Spec] = {
     "lift": _Spec("Lift", 1, 10, 300, "the cube is lifted", "lift/ph/low_dim_v15.hdf5"),
     "can": _Spec("PickPlaceCan", 1, 14, 300, "the can is in its bin", "can/ph/low_dim_v15.hdf5"),
-    "square": _Spec("NutAssemblySquare", 1, 14, 400, "the square nut is on its peg", "square/ph/low_dim_v15.hdf5"),
-    "tool_hang": _Spec("ToolHang", 1, 44, 700, "the tool hangs on the frame", "tool_hang/ph/low_dim_v15.hdf5"),
+    # The authors fine-tune square from the multi-human (MH) set and give tool_hang 1000 steps (robomimic: 700).
+    "square": _Spec("NutAssemblySquare", 1, 14, 400, "the square nut is on its peg", "square/mh/low_dim_v15.hdf5"),
+    "tool_hang": _Spec("ToolHang", 1, 44, 1000, "the tool hangs on the frame", "tool_hang/ph/low_dim_v15.hdf5"),
     "transport": _Spec("TwoArmTransport", 2, 41, 800, "the hammer is in the target bin",
                        "transport/ph/low_dim_v15.hdf5", (("env_configuration", "single-arm-opposed"),)),
 }
@@ -188,17 +190,21 @@ for _name, _spec in _TASKS.items():
         act_dim=7 * _spec.num_robots,
         max_episode_steps=_spec.max_episode_steps,
         make_env=functools.partial(RobomimicEnv, default_env_args(_name), _spec),
-        reward=f"-1 per step until {_spec.goal}, 0 on the success step, which ends the episode",
+        reward=f"-1 per step until {_spec.goal}, 0 on the success step (+ train.success_bonus, 5 by default), which ends "
+               "the episode",
         demo_source=(
-            f"robomimic hdf5 (`{_spec.dataset}`, proficient-human)"
+            f"robomimic hdf5 (`{_spec.dataset}`, {'multi-human' if '/mh/' in _spec.dataset else 'proficient-human'})"
             + (", or the local scripted expert" if _name in ("lift", "can", "square") else "")
         ),
         expert=functools.partial(_scripted_demos, _name) if _name in ("lift", "can", "square") else None,
-        datasets=(_spec.dataset, _spec.dataset.replace("_v15", "_v141"), _spec.dataset.replace("_v15", "")),
+        datasets=tuple(path.replace("_v15", version) for path in dict.fromkeys((_spec.dataset, _spec.dataset.replace("/mh/", "/ph/")))
+                       for version in ("_v15", "_v141", "")),
         env_workers=True,
         with_env_meta=_task_from_env_meta,
         demo_file="demos.hdf5",
         # Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps;
         # lift's BC success also jumps by 0.4 within 100 steps, hence the frequent checks.
-        defaults={"cpu": {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25}},
+        # The authors' robomimic wrapper adds +5 on the success step (`reward - 1`, then `+ 5.0`).
+        defaults={"paper": {"train.success_bonus": 5.0},
+                  "cpu": {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25, "train.success_bonus": 5.0}},
     ))

@@ -130,7 +130,11 @@ register(Task(
                        "critic.discount": 0.0, "actor.num_states": 32, "actor.group_size": 32,
                        "actor.lr": 3e-4, "actor.lr_warmup": 10, "actor.lr_end": 3e-4, "actor.clip_eps": 0.01,
                        "actor.tau": 0.02, "critic.batch_size": 128, "actor.bc_batch_size": 64,
-                       "train.eval_episodes": 256, "train.eval_envs": 64}
+                       "train.eval_episodes": 256, "train.eval_envs": 64,
+                       # A one-step bandit that tests whether the actor update keeps both optimal modes. Best-of-N
+                       # acting makes the rollouts, hence the success buffer, greedy: measured at seed 0 it ends
+                       # with 0.79 / 0.10 of the mass on the two optima, against 0.17 / 0.62 with one SDE sample.
+                       "actor.act_best_of_n": 1}
               for preset in ("cpu", "paper")},
 ))
 

@@ -77,6 +77,11 @@ class GaussianChainPolicy(GenerativePolicy):
     def step_mean(self, x: Tensor, k: Tensor | int, obs: Tensor, stochastic: bool) -> Tensor:
         raise NotImplementedError
 
+    def clips(self, stochastic: bool) -> bool:
+        """Whether intermediate steps are clipped to [-1, 1]: SDE steps by `clip_intermediate`, ODE steps by
+        `clip_ode` (the authors clip SDE steps only; on a Gaussian, clipping every ODE step narrows it ~25%)."""
+        return self.cfg.clip_intermediate if stochastic else self.cfg.clip_ode
+
     def check_log_prob_defined(self) -> None:
         """Raise where the configuration makes some step deterministic, so chain log-probs do not exist."""
 
@@ -155,7 +160,29 @@ def mlp(in_dim: int, hidden_dim: int, num_layers: int, out_dim: int) -> nn.Seque
     return nn.Sequential(*layers)
 
 
-class ConditionalMLP(nn.Module):
+class HiddenAutocast(nn.Module):
+    """A network whose hidden layers may run in bfloat16 (`train.precision bf16`) while its output layer and
+    everything computed from the output (velocities, log-probs, Q values, losses) stay float32: bf16 keeps
+    8 mantissa bits, so a Q of -50 would be quantised to steps of 0.25, far coarser than the advantages.
+    On CPUs with AMX or AVX512-BF16, and on GPUs, the bf16 matmuls are several times faster."""
+
+    hidden_dtype: torch.dtype | None = None
+
+    def hidden_precision(self, device: torch.device):
+        return torch.autocast(device.type, dtype=self.hidden_dtype or torch.bfloat16, enabled=self.hidden_dtype is not None)
+
+
+PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16}
+
+
+def set_hidden_precision(module: nn.Module, precision: str) -> None:
+    """Run the hidden layers of every `HiddenAutocast` network inside `module` in `precision` (fp32 or bf16)."""
+    for network in module.modules():
+        if isinstance(network, HiddenAutocast):
+            network.hidden_dtype = PRECISIONS[precision]
+
+
+class ConditionalMLP(HiddenAutocast):
     """f(x, t, obs) with the first layer split by input.
 
     Equivalent to one Linear on concat(x, emb(t), obs), but the obs and time terms are computed once per
@@ -172,7 +199,9 @@ class ConditionalMLP(nn.Module):
 
     def forward(self, x: Tensor, t: Tensor, obs: Tensor) -> Tensor:
         """x [..., X]; t and obs broadcastable to x's leading dims: t [...], obs [..., O]."""
-        cond = self.obs_in(obs) + self.time_in(sinusoidal_embedding(t, self.time_dim)) + self.x_in.bias  # small
-        hidden = F.linear(x, self.x_in.weight)
-        hidden += cond  # in place on the one full-size tensor; safe, as linear's backward does not need its output
-        return self.trunk(hidden)
+        with self.hidden_precision(x.device):
+            cond = self.obs_in(obs) + self.time_in(sinusoidal_embedding(t, self.time_dim)) + self.x_in.bias  # small
+            hidden = F.linear(x, self.x_in.weight)
+            hidden += cond  # in place on the one full-size tensor; safe, as linear's backward does not need its output
+            hidden = self.trunk[:-1](hidden)
+        return self.trunk[-1](hidden.float())

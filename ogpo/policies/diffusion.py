@@ -12,7 +12,7 @@ regressed onto eps (MSE) at t ~ U{1..K}.
 Latent index k (latents[..., k, :]) holds diffusion time t = K - k: latent 0 is x_K ~ N(0, I), latent K the
 action x_0, and step k maps x_t to x_{t-1}. Every step first predicts
     x0_hat = (x_t - sqrt(1 - abar_t)*eps) / sqrt(abar_t),
-clipped to [-1, 1] when `clip_intermediate` (the predicted clean action x0_hat is what is clipped, as in
+clipped to [-1, 1] when `clip_intermediate` (SDE) or `clip_ode` (DDIM) (the predicted clean action x0_hat is what is clipped, as in
 DPPO's `denoised_clip_value` and diffusers' `clip_sample`; the step mean and the latents themselves are not).
 
 SDE step (mode "sde", DDPM ancestral): x_{t-1} ~ N(m_t, s_t^2 I) with the DDPM posterior q(x_{t-1} | x_t, x0_hat):
@@ -93,20 +93,20 @@ class DiffusionPolicy(GaussianChainPolicy):
         x_t = abar.sqrt() * actions + (1 - abar).sqrt() * noise
         return F.mse_loss(self.epsilon(x_t, t.to(actions.dtype) / self.num_steps, obs), noise)
 
-    def predict_x0(self, x: Tensor, k: Tensor | int, obs: Tensor) -> tuple[Tensor, Tensor]:
+    def predict_x0(self, x: Tensor, k: Tensor | int, obs: Tensor, clip: bool = True) -> tuple[Tensor, Tensor]:
         """(x0_hat, eps_hat) of step k from latent x [..., D]; x0_hat clipped (and eps_hat made consistent with
-        it) when `clip_intermediate`. k is an int or a [K] index matching x's second-to-last dim."""
+        it) when `clip`. k is an int or a [K] index matching x's second-to-last dim."""
         eps = self.epsilon(x, self.net_time[k], obs)
         sa, s1m = self.sqrt_abar[k][..., None], self.sqrt_one_minus_abar[k][..., None]
         x0 = (x - s1m * eps) / sa
-        if self.cfg.clip_intermediate:
+        if clip:
             x0 = x0.clamp(-1.0, 1.0)
             eps = (x - sa * x0) / s1m
         return x0, eps
 
     def step_mean(self, x: Tensor, k: Tensor | int, obs: Tensor, stochastic: bool) -> Tensor:
         """DDPM posterior mean (stochastic) or DDIM eta=0 update (deterministic) of step k from latent x."""
-        x0, eps = self.predict_x0(x, k, obs)
+        x0, eps = self.predict_x0(x, k, obs, self.clips(stochastic))
         if stochastic:
             return self.coef_x0[k][..., None] * x0 + self.coef_xt[k][..., None] * x
         return self.ddim_coef_x0[k][..., None] * x0 + self.ddim_coef_eps[k][..., None] * eps

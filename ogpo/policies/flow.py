@@ -55,4 +55,4 @@ class FlowPolicy(GaussianChainPolicy):
         mean = x + v / self.num_steps
         if stochastic:
             mean = mean + self.score_coef[k][..., None] * (t[..., None] * v - x)
-        return mean.clamp(-1.0, 1.0) if self.cfg.clip_intermediate else mean
+        return mean.clamp(-1.0, 1.0) if self.clips(stochastic) else mean

@@ -70,25 +70,48 @@ def _set_rng_state(tensors: dict, meta: dict) -> None:
     random.setstate((version, tuple(internal), gauss))
 
 
-def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, device: torch.device) -> None:
+def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
+    """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
+    return rewards + bonus * (success & terminated) if bonus else rewards
+
+
+def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, device: torch.device,
+              success_bonus: float = 0.0) -> None:
+    rewards = with_success_bonus(chunk.rewards, chunk.success, chunk.terminated, success_bonus)
     for j in range(chunk.stepped.shape[0]):
         rows = np.flatnonzero(chunk.stepped[j])
         if len(rows) == 0:
             continue
         replay.add(torch.as_tensor(rows, device=device), normalizer.obs(chunk.obs[j, rows], device),
                    normalizer.actions_from_env(chunk.actions[j, rows], device),
-                   torch.as_tensor(chunk.rewards[j, rows], device=device),
+                   torch.as_tensor(rewards[j, rows], device=device),
                    torch.as_tensor(chunk.terminated[j, rows], device=device),
                    torch.as_tensor(chunk.truncated[j, rows], device=device),
                    normalizer.obs(chunk.next_obs[j, rows], device),
                    torch.as_tensor(chunk.success[j, rows], device=device))
 
 
-def add_demos(replay: ReplayBuffer, row: int, demos: DemoSet, normalizer: Normalizer, device: torch.device) -> None:
+def demo_rewards(demos: DemoSet, success_bonus: float) -> np.ndarray:
+    """Demonstration rewards [N] with the success bonus on each successful episode's last step, as online."""
+    last = np.zeros(len(demos.rewards), bool)
+    last[np.asarray(demos.episode_ends) - 1] = True
+    success = np.repeat(np.asarray(demos.success, bool), np.diff(np.concatenate([[0], demos.episode_ends])))
+    return with_success_bonus(demos.rewards, success, last, success_bonus)
+
+
+def add_demos(replay: ReplayBuffer, row: int, demos: DemoSet, normalizer: Normalizer, device: torch.device,
+              success_bonus: float = 0.0) -> None:
     ends = torch.as_tensor(demos.episode_ends, device=device)
     replay.add_episodes(row, normalizer.obs(demos.observations, device), normalizer.actions_from_env(demos.actions, device),
-                        torch.as_tensor(demos.rewards, device=device), ends, torch.as_tensor(demos.success, device=device),
+                        torch.as_tensor(demo_rewards(demos, success_bonus), device=device), ends, torch.as_tensor(demos.success, device=device),
                         torch.as_tensor(demos.success, device=device))
+
+
+def acting_policy_name(algo) -> str:
+    """The checkpoint group `ogpo eval` rebuilds: the evaluated GCP, or the whole method."""
+    if not algo.acts_with_policy_target:
+        return "algorithm"
+    return "policy" if algo.cfg.train.eval_policy == "online" else "policy_target"
 
 
 def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str | None = None, resume: bool = False,
@@ -145,17 +168,20 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         if demos is None:
             raise OGPOError("train.demos_in_buffer is set but no demonstrations were given (pass --demos)")
         demos.check_matches(task.obs_dim, task.act_dim, task.name)
-        add_demos(replay, t.num_envs, demos, normalizer, device)
+        add_demos(replay, t.num_envs, demos, normalizer, device, t.success_bonus)
 
     meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
                  "task": task_metadata(task),
-                 "acting_policy": "policy_target" if algo.acts_with_policy_target else "algorithm"}
+                 "acting_policy": acting_policy_name(algo)}
 
     eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
 
     def run_eval() -> dict:
-        result = evaluate(task, algo.policy_target if algo.acts_with_policy_target else algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
-                          device, eval_envs)
+        result = evaluate(task, algo.evaluation_policy(), normalizer, t.eval_episodes, t.eval_envs, t.seed + 1,
+                          t.eval_mode, device, eval_envs)
+        if t.eval_acting and algo.acts_with_policy_target:  # the rollout rule itself (best-of-N SDE chunks)
+            acting = evaluate(task, algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs)
+            result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()})
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
 
@@ -220,7 +246,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             tick = time.perf_counter()
             chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
             timing["sim"] += time.perf_counter() - tick
-            add_chunk(replay, chunk, normalizer, device)
+            add_chunk(replay, chunk, normalizer, device, t.success_bonus)
             algo.observe(chunk)
             steps = chunk.num_steps
             timing["steps"] += steps

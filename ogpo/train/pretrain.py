@@ -18,6 +18,7 @@ from ogpo.data.demoset import DemoSet
 from ogpo.envs.registry import get_task
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
+from ogpo.policies.base import set_hidden_precision
 from ogpo.train.checkpoint import save_checkpoint
 from ogpo.train.evaluate import evaluate, make_eval_envs
 from ogpo.train.rundir import RunDir, plot_success
@@ -32,11 +33,13 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
     seed_everything(t.seed, t.threads)
     device = torch.device(t.device)
     run = RunDir(run_path, cfg)
-    normalizer = Normalizer.from_demos(demos, task.action_low, task.action_high)
+    normalizer = Normalizer.from_demos(demos, task.action_low, task.action_high, cfg.policy.obs_norm,
+                                       cfg.policy.obs_clip)
     obs_raw, chunks_raw = demos.action_chunks(cfg.policy.horizon)
     obs = normalizer.obs(obs_raw, device)  # [N, O]
     chunks = normalizer.actions_from_env(chunks_raw, device).reshape(len(obs), -1)  # [N, H*A]
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    set_hidden_precision(policy, t.precision)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=p.lr)
     clip = 0 < p.clip_threshold <= 1
     meta = {"kind": "bc", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(), "task": task_metadata(task),

@@ -1,0 +1,183 @@
+"""The switches that make ogpo run the authors' recipe (README "where ogpo differs from the authors' code"):
+each one changes what it should, checked on small hand-built cases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from ogpo.buffers import ReplayBuffer
+from ogpo.config import build_config
+from ogpo.critics import random_head_min
+from ogpo.data.demoset import DemoSet
+from ogpo.normalization import Normalizer
+from ogpo.train.online import demo_rewards, with_success_bonus
+from test_ogpo_math import tiny_algo
+
+
+def two_episode_replay() -> ReplayBuffer:
+    """One row: episode 0 (t < 10) fails by truncation, episode 1 (t = 10..19) succeeds; obs encodes t."""
+    replay = ReplayBuffer(num_rows=1, capacity=64, obs_dim=1, act_dim=2)
+    for t in range(20):
+        end = t in (9, 19)
+        replay.add(torch.tensor([0]), torch.tensor([[float(t)]]), torch.zeros(1, 2), -torch.ones(1),
+                   torch.tensor([end and t == 19]), torch.tensor([end and t == 9]), torch.tensor([[t + 1.0]]),
+                   torch.tensor([t == 19]))
+    return replay
+
+
+def test_random_head_min_draws_heads_per_candidate():
+    q = torch.arange(4.0)[:, None, None].expand(4, 3, 1000).clone()  # head m has value m everywhere
+    low = random_head_min(q, 2, torch.Generator().manual_seed(0))
+    # min of two heads drawn with replacement from 4: P(min = m) = ((4-m)^2 - (3-m)^2) / 16
+    freq = torch.stack([(low == m).float().mean() for m in range(4)])
+    torch.testing.assert_close(freq, torch.tensor([7, 5, 3, 1]) / 16, atol=0.02, rtol=0)
+    assert torch.equal(random_head_min(q, 0), torch.zeros(3, 1000))  # 0: min over all heads
+
+
+class LinearCritic(nn.Module):
+    """Q_m(s, a) = m * a[0]: every head prefers the largest first action coordinate."""
+
+    def __init__(self, heads: int):
+        super().__init__()
+        self.heads = heads
+
+    def forward(self, obs, actions):
+        return torch.arange(1.0, self.heads + 1)[:, None] * actions[:, 0]
+
+
+def test_best_of_n_acting_picks_the_highest_scored_sample():
+    algo = tiny_algo(**{"actor.act_best_of_n": 16, "actor.act_heads": 2})
+    algo.critic_target = LinearCritic(3)
+    obs = torch.zeros(64, 1)
+    single = tiny_algo(**{"actor.act_best_of_n": 1})
+    single.policy_target.load_state_dict(algo.policy_target.state_dict())
+    best = algo.act(obs, "sde", torch.Generator().manual_seed(0))
+    plain = single.act(obs, "sde", torch.Generator().manual_seed(0))
+    assert best.shape == plain.shape == (64, 2)
+    # The best of 16 draws of the first coordinate is far above one draw's mean.
+    assert best[:, 0].mean() > plain[:, 0].mean() + 2 * plain[:, 0].std() / 8 ** 0.5
+    # The chosen chunk is one of the candidates: redraw them with the same generator and check membership.
+    candidates = algo.policy_target.sample_chain(obs, 16, "sde", torch.Generator().manual_seed(0),
+                                                 with_log_prob=False).actions
+    assert torch.isclose(candidates, best[:, None]).all(-1).any(-1).all()
+
+
+def test_success_buffer_waits_for_min_steps_then_feeds_cloning_and_critic():
+    replay = two_episode_replay()  # 10 successful steps
+    gated = tiny_algo(**{"actor.critic_on_success": True, "actor.success_min_steps": 11,
+                         "critic.success_batch": "extra", "actor.bc_weight": 1.0})
+    open_ = tiny_algo(**{"actor.critic_on_success": True, "actor.success_min_steps": 10,
+                         "critic.success_batch": "extra", "actor.bc_weight": 1.0})
+    assert not gated.success_ready(replay) and open_.success_ready(replay)
+    seen: dict[str, list] = {"gated": [], "open": []}
+    for name, algo in (("gated", gated), ("open", open_)):
+        step = algo.td_step
+        algo.td_step = lambda batch, step=step, name=name: seen[name].append(batch.obs[:, 0].clone()) or step(batch)
+        algo.update_critic(replay)
+    assert len(seen["gated"]) == 1 and len(seen["open"]) == 2  # extra: a second full TD step on success data
+    assert (seen["open"][1] >= 10).all() and len(seen["open"][1]) == open_.cfg.critic.batch_size
+    assert gated.critic_updates == open_.critic_updates == 1  # one critic update, as UTD counts it
+
+
+def test_half_success_batches_follow_the_gate():
+    replay = two_episode_replay()
+    algo = tiny_algo(**{"actor.critic_on_success": True, "critic.success_batch": "half", "critic.batch_size": 64,
+                        "actor.success_min_steps": 100})
+    torch.manual_seed(0)
+    assert (algo.sample_critic_batch(replay).obs[:, 0] < 10).any()  # not ready: plain replay
+    algo.cfg.actor.success_min_steps = 5
+    assert (algo.sample_critic_batch(replay).obs[32:, 0] >= 10).all()
+
+
+def test_success_bonus_lands_on_success_steps_online_and_in_demos():
+    rewards = np.full((2, 3), -1.0)
+    success = np.array([[False, False, True], [False, False, False]])
+    terminated = success.copy()
+    np.testing.assert_array_equal(with_success_bonus(rewards, success, terminated, 5.0),
+                                  [[-1, -1, 4], [-1, -1, -1]])
+    demos = DemoSet(np.zeros((5, 1)), np.zeros((5, 1)), np.array([-1, -1, 0, -1, -1.0]), np.array([3, 5]),
+                    np.array([True, False]), source="test")
+    np.testing.assert_array_equal(demo_rewards(demos, 5.0), [-1, -1, 5, -1, -1])
+
+
+def test_robomimic_defaults_carry_the_authors_bonus_and_limits():
+    from ogpo.envs.registry import get_task
+
+    for preset in ("cpu", "paper"):
+        assert build_config(preset, task="lift").train.success_bonus == 5.0
+    assert build_config("cpu", task="cube-single").train.success_bonus == 0.0
+    assert get_task("tool_hang").max_episode_steps == 1000
+    assert get_task("square").datasets[0] == "square/mh/low_dim_v15.hdf5"
+
+
+@pytest.mark.parametrize("mode", ["none", "std", "minmax"])
+def test_observation_normalisations(mode):
+    rng = np.random.default_rng(0)
+    obs = np.stack([rng.uniform(2, 4, 500), np.full(500, 7.0), rng.normal(0.5, 1.5e-4, 500)], 1).astype(np.float32)
+    demos = DemoSet(obs, np.zeros((500, 1), np.float32), np.zeros(500), np.array([500]), np.array([True]), source="t")
+    norm = Normalizer.from_demos(demos, -1.0, 1.0, mode)
+    out = norm.obs(obs).numpy()
+    if mode == "none":
+        np.testing.assert_array_equal(out, obs)
+    elif mode == "std":
+        np.testing.assert_allclose(out[:, 0].std(), 1.0, rtol=1e-3)
+    else:
+        np.testing.assert_allclose([out[:, 0].min(), out[:, 0].max()], [-1, 1], atol=1e-5)
+    assert np.abs(out[:, 1]).max() < 1e-5 or mode == "none"  # a constant dim maps to 0 (no division by 0)
+    restored = Normalizer.from_dict(norm.to_dict())
+    np.testing.assert_array_equal(restored.obs(obs).numpy(), out)
+
+
+def test_default_normalisation_bounds_states_far_outside_the_demos():
+    """cube-single's dim 4 has std 1.5e-4 in the demos: an object pushed 0.1 off it would be a 700-sigma input
+    under plain standardisation (100 with its 1e-3 floor); the cpu preset's normaliser keeps every input within +-obs_clip."""
+    cfg = build_config("cpu", task="cube-single")
+    rng = np.random.default_rng(0)
+    obs = np.stack([rng.normal(0, 1, 500), rng.normal(0.5, 1.5e-4, 500)], 1).astype(np.float32)
+    demos = DemoSet(obs, np.zeros((500, 1), np.float32), np.zeros(500), np.array([500]), np.array([True]), source="t")
+    norm = Normalizer.from_demos(demos, -1.0, 1.0, cfg.policy.obs_norm, cfg.policy.obs_clip)
+    far = norm.obs(np.array([[50.0, 0.6]], np.float32))
+    assert cfg.policy.obs_clip > 0 and far.abs().max() <= cfg.policy.obs_clip
+    legacy = Normalizer.from_demos(demos, -1.0, 1.0, "std")
+    assert legacy.obs(np.array([[0.0, 0.6]], np.float32)).abs().max() > 50  # what the clip prevents
+
+
+def test_old_checkpoint_normalisers_load_as_unclipped_standardisation():
+    old = {"obs_mean": [1.0], "obs_std": [2.0], "act_low": [-1.0], "act_high": [1.0]}
+    norm = Normalizer.from_dict(old)
+    assert norm.obs_clip == 0.0 and norm.obs_norm == "std"
+    assert norm.obs(np.array([[101.0]], np.float32)).item() == 50.0
+
+
+def test_evaluation_policy_follows_eval_policy():
+    online = tiny_algo(**{"train.eval_policy": "online"})
+    ema = tiny_algo(**{"train.eval_policy": "ema"})
+    assert online.evaluation_policy() is online.policy and ema.evaluation_policy() is ema.policy_target
+
+
+def test_bf16_hidden_layers_match_fp32_within_tolerance():
+    """`train.precision bf16` runs hidden layers in bfloat16; outputs, log-probs and gradients stay close to fp32,
+    and the PPO ratio of the same network in both precisions stays well inside the clip (0.01)."""
+    fp32 = tiny_algo(**{"policy.hidden_dim": 128, "critic.hidden_dim": 128})
+    bf16 = tiny_algo(**{"policy.hidden_dim": 128, "critic.hidden_dim": 128, "train.precision": "bf16"})
+    for name, module in fp32.modules().items():
+        bf16.modules()[name].load_state_dict(module.state_dict())
+    torch.manual_seed(0)
+    obs = torch.randn(32, 1)
+    chain = fp32.policy.sample_chain(obs, 8, "sde", torch.Generator().manual_seed(0))
+    log_prob = {name: algo.policy.chain_log_prob(obs, chain.latents) for name, algo in (("fp32", fp32), ("bf16", bf16))}
+    ratio = (log_prob["bf16"] - chain.log_prob).exp()
+    assert (ratio - 1).abs().max() < 2e-3
+    q32, q16 = fp32.critic(obs, chain.actions[:, 0]), bf16.critic(obs, chain.actions[:, 0])
+    assert q16.dtype == torch.float32
+    torch.testing.assert_close(q16, q32, atol=2e-2, rtol=2e-2)
+    grads = {}
+    for name, lp in log_prob.items():
+        algo = fp32 if name == "fp32" else bf16
+        algo.policy.zero_grad()
+        lp.mean().backward()
+        grads[name] = torch.cat([p.grad.flatten() for p in algo.policy.parameters()])
+    assert torch.nn.functional.cosine_similarity(grads["fp32"], grads["bf16"], dim=0) > 0.99
