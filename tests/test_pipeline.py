@@ -16,6 +16,7 @@ from ogpo.train.checkpoint import load_checkpoint
 from ogpo.train.evaluate import load_acting_policy
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
+from ogpo.train.rundir import RunDir
 
 POINTMAZE_SMALL = {
     "pretrain.max_steps": 300, "pretrain.eval_every": 150, "pretrain.eval_episodes": 8, "pretrain.clip_threshold": 0.0,
@@ -69,7 +70,9 @@ def test_clip_bc_stops_at_threshold(tmp_path):
 
 def test_clip_bc_rolls_back_when_success_overshoots_the_ceiling(tmp_path):
     overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 3000, "pretrain.eval_every": 400,
-                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.55, "pretrain.clip_ceiling": 0.65}
+                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.55, "pretrain.clip_ceiling": 0.65,
+                 # the BC trajectory this test was laid out on (0.3, 0.5, 0.8 at steps 400, 800, 1200)
+                 "policy.obs_norm": "std", "policy.obs_clip": 0.0, "policy.clip_ode": True}
     cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
     summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
@@ -98,6 +101,10 @@ def test_resume_equals_uninterrupted_run(tmp_path, pointmaze_bc):
         f.write(json.dumps({"phase": "online", "env_steps": 10**6}) + "\n")
     resumed = finetune(None, tmp_path / "cut", resume=True, progress=False)
     assert resumed["env_steps"] == full["env_steps"]
+    # every evaluation wrote its Q-vs-Monte-Carlo pairs, and the run its plot of the first and last
+    assert len(list((tmp_path / "full" / "q_vs_mc").glob("*.json"))) == sum(
+        "eval/success_rate" in r for r in _comparable(RunDir.open_existing(tmp_path / "full").rows()) if r["phase"] == "online")
+    assert (tmp_path / "full" / "q_vs_mc.png").exists()
     rows_full = [json.loads(x) for x in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines()]
     rows_cut = [json.loads(x) for x in (tmp_path / "cut" / "metrics.jsonl").read_text().splitlines()]
     assert _comparable(rows_cut) == _comparable(rows_full)
@@ -141,7 +148,7 @@ def test_non_finite_loss_stops_with_message_and_keeps_checkpoint(tmp_path, point
     def poisoned(q, target):
         calls["n"] += 1
         loss = real_loss(q, target)
-        return loss * float("nan") if calls["n"] > 200 else loss  # after the first checkpoint
+        return loss * float("nan") if calls["n"] > 300 else loss  # after the first checkpoint (1-2 TD steps per update)
 
     monkeypatch.setattr(base, "critic_loss", poisoned)
     with pytest.raises(NonFiniteLossError, match="critic loss became nan.*last checkpoint"):

@@ -181,3 +181,31 @@ def test_bf16_hidden_layers_match_fp32_within_tolerance():
         lp.mean().backward()
         grads[name] = torch.cat([p.grad.flatten() for p in algo.policy.parameters()])
     assert torch.nn.functional.cosine_similarity(grads["fp32"], grads["bf16"], dim=0) > 0.99
+
+
+def test_discounted_returns_to_go_closed_form():
+    from ogpo.train.evaluate import discounted_returns_to_go
+
+    np.testing.assert_allclose(discounted_returns_to_go(np.array([-1.0, -1.0, 4.0]), 0.5), [-1 - 0.5 + 1, -1 + 2, 4])
+
+
+def test_value_probe_pairs_each_decision_with_its_monte_carlo_return():
+    """toy-pointmaze with an untrained policy (every episode fails, 100 steps of -1): one pair per executed chunk,
+    each with the discounted return of the steps left in its episode."""
+    from ogpo.envs.registry import get_task
+    from ogpo.policies import make_policy
+    from ogpo.train.evaluate import ValueProbe, evaluate
+
+    cfg = build_config("cpu", task="toy-pointmaze", overrides={"policy.hidden_dim": 16, "policy.num_layers": 1})
+    task = get_task("toy-pointmaze")
+    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
+    norm = Normalizer(np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32), -np.ones(2, np.float32),
+                      np.ones(2, np.float32))
+    probe = ValueProbe(lambda obs, chunks: torch.full((len(obs),), -3.0), gamma=0.9, success_bonus=5.0)
+    result = evaluate(task, policy, norm, 6, 3, seed=0, probe=probe)
+    assert result["eval/success_rate"] == 0 and result["eval/length"] == task.max_episode_steps
+    horizon, steps = policy.horizon, task.max_episode_steps
+    per_episode = [-(1 - 0.9 ** (steps - start)) / (1 - 0.9) for start in range(0, steps, horizon)]
+    assert len(probe.pairs) == 6 * len(per_episode)
+    np.testing.assert_allclose(sorted(m for _, m in probe.pairs), sorted(per_episode * 6), rtol=1e-6)
+    assert result["q_vs_mc/bias"] == pytest.approx(-3.0 - np.mean(per_episode))

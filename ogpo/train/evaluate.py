@@ -7,8 +7,12 @@ own generator, so evaluating never changes the training RNG. success_rate = succ
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from typing import Callable
+
 import numpy as np
 import torch
+from torch import Tensor
 
 from ogpo import OGPOError
 from ogpo.algos import Algorithm, make_algorithm
@@ -20,12 +24,48 @@ from ogpo.policies import GenerativePolicy, make_policy
 from ogpo.train.checkpoint import load_checkpoint
 
 
+def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
+    """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
+    return rewards + bonus * (success & terminated) if bonus else rewards
+
+
+def discounted_returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = sum_{k >= t} gamma^(k-t) r_k for one episode's rewards [T] (no bootstrap past its end)."""
+    returns = np.zeros(len(rewards) + 1)
+    for t in range(len(rewards) - 1, -1, -1):
+        returns[t] = rewards[t] + gamma * returns[t + 1]
+    return returns[:-1]
+
+
+@dataclass
+class ValueProbe:
+    """The Q-vs-Monte-Carlo diagnostic (the authors' plot_q_vs_mc): `q(obs, chunks)` scores each executed chunk
+    (normalised obs [n, O], chunks [n, D] -> [n]); after its episode ends it is paired with the discounted return
+    actually collected from that decision point on, in the training reward (success bonus included)."""
+
+    q: Callable[[Tensor, Tensor], Tensor]
+    gamma: float
+    success_bonus: float = 0.0
+    pairs: list[tuple[float, float]] = field(default_factory=list)
+    """(Q, Monte-Carlo return) of every decision point of the evaluation's episodes."""
+
+    def summary(self) -> dict[str, float]:
+        q, mc = np.asarray(self.pairs, dtype=np.float64).reshape(-1, 2).T
+        if len(q) < 2:
+            return {}
+        corr = float(np.corrcoef(q, mc)[0, 1]) if q.std() > 0 and mc.std() > 0 else 0.0
+        return {"q_vs_mc/q_mean": float(q.mean()), "q_vs_mc/mc_mean": float(mc.mean()),
+                "q_vs_mc/bias": float((q - mc).mean()), "q_vs_mc/abs_error": float(np.abs(q - mc).mean()),
+                "q_vs_mc/corr": corr}
+
+
 @torch.no_grad()
 def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Normalizer, episodes: int, num_envs: int,
-             seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None) -> dict[str, float]:
+             seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None,
+             probe: ValueProbe | None = None) -> dict[str, float]:
     """`policy` is anything with `sample(obs, mode, generator)` and `horizon`: a GCP, or an Algorithm that acts
     with more than its GCP. Pass `envs` (from `make_eval_envs`) to reuse simulators; they are reset to the same
-    seeds."""
+    seeds. With `probe`, every executed chunk is also scored for the Q-vs-Monte-Carlo diagnostic."""
     owned = envs is None
     envs = envs or make_eval_envs(task, episodes, num_envs, seed)
     num_envs = envs.num_envs
@@ -34,12 +74,29 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
     envs.start(quota)
     generator = torch.Generator(device).manual_seed(seed)
     records = []
+    decisions: list[list[tuple[float, int]]] = [[] for _ in range(num_envs)]  # (Q, step index) per running episode
+    rewards: list[list[float]] = [[] for _ in range(num_envs)]
     while not envs.all_idle:
         running = np.flatnonzero(envs.running)
-        chunks = policy.sample(normalizer.obs(envs.obs[running], device), mode, generator)
+        obs = normalizer.obs(envs.obs[running], device)
+        chunks = policy.sample(obs, mode, generator)
+        if probe is not None:
+            for env, q in zip(running, probe.q(obs, chunks).tolist()):
+                decisions[env].append((q, len(rewards[env])))
         actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
         actions[running] = normalizer.actions_to_env(chunks)
-        records += envs.step_chunk(actions).finished
+        chunk = envs.step_chunk(actions)
+        records += chunk.finished
+        if probe is None:
+            continue
+        shaped = with_success_bonus(chunk.rewards, chunk.success, chunk.terminated, probe.success_bonus)
+        for env in running:
+            rewards[env] += shaped[chunk.stepped[:, env], env].tolist()
+        for record in chunk.finished:
+            env = record.env_index
+            returns = discounted_returns_to_go(np.asarray(rewards[env]), probe.gamma)
+            probe.pairs += [(q, float(returns[start])) for q, start in decisions[env]]
+            decisions[env], rewards[env] = [], []
     if owned:
         envs.close()
     return {
@@ -47,6 +104,7 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
         "eval/episodes": len(records),
         "eval/return": float(np.mean([r.ret for r in records])),
         "eval/length": float(np.mean([r.length for r in records])),
+        **(probe.summary() if probe is not None else {}),
     }
 
 

@@ -32,8 +32,9 @@ from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
-from ogpo.train.evaluate import evaluate, make_eval_envs
-from ogpo.train.rundir import RunDir, plot_success
+from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs, with_success_bonus
+from ogpo.critics import aggregate
+from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
 from ogpo.utils import seed_everything, task_metadata
 
 
@@ -68,11 +69,6 @@ def _set_rng_state(tensors: dict, meta: dict) -> None:
     np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
     version, internal, gauss = meta["python"]
     random.setstate((version, tuple(internal), gauss))
-
-
-def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
-    """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
-    return rewards + bonus * (success & terminated) if bonus else rewards
 
 
 def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, device: torch.device,
@@ -177,8 +173,15 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
 
     def run_eval() -> dict:
+        probe = None
+        if hasattr(algo, "critic"):  # the Q-vs-Monte-Carlo diagnostic of the target critic (DPPO has none)
+            how = cfg.critic.target_aggregation
+            probe = ValueProbe(lambda obs, chunks: aggregate(algo.critic_target(obs, chunks), how),
+                               cfg.critic.discount, t.success_bonus)
         result = evaluate(task, algo.evaluation_policy(), normalizer, t.eval_episodes, t.eval_envs, t.seed + 1,
-                          t.eval_mode, device, eval_envs)
+                          t.eval_mode, device, eval_envs, probe)
+        if probe is not None:
+            write_q_vs_mc(run.path, state.env_steps, probe.pairs)
         if t.eval_acting and algo.acts_with_policy_target:  # the rollout rule itself (best-of-N SDE chunks)
             acting = evaluate(task, algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs)
             result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()})
@@ -296,6 +299,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     rows_all = run.rows()
     plot_success([r for r in rows_all if r["phase"] == "online"], run.path / "success_vs_env_steps.png", "env_steps",
                  f"{t.algo} on {task.name}")
+    plot_q_vs_mc(run.path, f"{t.algo} on {task.name}")
     evals = [r for r in rows_all if "eval/success_rate" in r and r["phase"] == "online"]
     return {"env_steps": state.env_steps, "start_success": evals[0]["eval/success_rate"],
             "final_success": evals[-1]["eval/success_rate"], "eval_episodes": evals[-1]["eval/episodes"],

@@ -118,3 +118,54 @@ def plot_success(rows: list[dict], path: Path, x_key: str, title: str) -> Path |
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def write_q_vs_mc(run_path: Path, env_steps: int, pairs: list[tuple[float, float]]) -> Path:
+    """One evaluation's (Q, Monte-Carlo return) pairs as `q_vs_mc/<env_steps>.json` (rewritten if re-evaluated)."""
+    q, mc = (list(column) for column in zip(*pairs)) if pairs else ([], [])
+    path = Path(run_path) / "q_vs_mc" / f"{env_steps}.json"
+    path.parent.mkdir(exist_ok=True)
+    write_json_atomic(path, {"env_steps": env_steps, "q": [round(v, 4) for v in q], "mc": [round(v, 4) for v in mc]})
+    return path
+
+
+def read_q_vs_mc(run_path: Path) -> list[dict]:
+    """Every evaluation's Q-vs-Monte-Carlo pairs of a run, by env steps."""
+    files = sorted((Path(run_path) / "q_vs_mc").glob("*.json"), key=lambda p: int(p.stem))
+    return [json.loads(p.read_text()) for p in files]
+
+
+def q_vs_mc_figure(series: dict[str, tuple[list[float], list[float]]], path: Path, title: str) -> Path | None:
+    """Scatter of critic Q against the Monte-Carlo return of the same decision points, one colour per series."""
+    series = {k: v for k, v in series.items() if len(v[0])}
+    if not series:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    values = [x for q, mc in series.values() for x in (*q, *mc)]
+    low, high = min(values), max(values)
+    ax.plot([low, high], [low, high], color="grey", lw=1, ls="--", label="Q = return")
+    for label, (q, mc) in series.items():
+        ax.scatter(mc, q, s=4, alpha=0.35, label=label)
+    ax.set_xlabel("Monte-Carlo discounted return from the decision point")
+    ax.set_ylabel("critic Q of the executed chunk")
+    ax.grid(alpha=0.3)
+    ax.legend(markerscale=3, fontsize=8)
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def plot_q_vs_mc(run_path: Path, title: str) -> Path | None:
+    """`q_vs_mc.png` of a run: its first (BC start) and last evaluation."""
+    evals = read_q_vs_mc(run_path)
+    if not evals:
+        return None
+    chosen = {f"env step {e['env_steps']}": (e["q"], e["mc"]) for e in (evals[0], evals[-1])}
+    return q_vs_mc_figure(chosen, Path(run_path) / "q_vs_mc.png", f"{title}: critic vs Monte-Carlo")
