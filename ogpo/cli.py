@@ -197,7 +197,7 @@ def cmd_demo(args) -> dict:
 def cmd_report(args) -> dict:
     from ogpo.report import build_report
 
-    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps)
+    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric)
     print(text, end="")
     return report
 
@@ -275,6 +275,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label-by", nargs="+", default=[], metavar="KEY",
                    help="dotted config keys appended to the label, e.g. actor.extraction")
     p.add_argument("--max-env-steps", type=int, help="only evaluations up to this env step (runs of different lengths)")
+    p.add_argument("--metric", default="eval", choices=("eval", "eval_acting"),
+                   help="evaluation to report: eval (train.eval_policy's ODE) or eval_acting (the rollout acting rule)")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("sweep", help="a grid of tasks x methods x seeds from one shared BC start per task (Ray)")

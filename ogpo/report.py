@@ -16,9 +16,10 @@ import numpy as np
 from scipy import stats
 
 from ogpo import OGPOError
+from ogpo.train.rundir import q_vs_mc_figure, read_q_vs_mc
 
 CONFIDENCE = 0.95
-THRESHOLDS = (0.5, 0.8)
+THRESHOLDS = (0.5, 0.8, 0.95)
 MIN_IQM_SEEDS = 5
 """The IQM trims a quarter of the seeds at each end: below five seeds it is no longer a robust summary."""
 BOOTSTRAP_REPS = 10_000
@@ -121,12 +122,15 @@ def config_value(config: dict, key: str, where: Path):
     return value
 
 
-def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> Run | None:
+def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
+             metric: str = "eval") -> Run | None:
     """The run in directory `path`, or None when it has no online evaluations (e.g. a BC pretraining run).
-    With `max_env_steps` only the evaluations up to that step count (to compare runs of different lengths)."""
+    With `max_env_steps` only the evaluations up to that step count (to compare runs of different lengths).
+    `metric` is the evaluation read: eval (the main one) or eval_acting (the rollout acting rule)."""
+    key = f"{metric}/success_rate"
     with (path / "metrics.jsonl").open() as f:
         evals = [row for row in map(json.loads, filter(str.strip, f))
-                 if row.get("phase") == "online" and "eval/success_rate" in row
+                 if row.get("phase") == "online" and key in row
                  and (max_env_steps is None or row["env_steps"] <= max_env_steps)]
     if not evals:
         return None
@@ -140,10 +144,11 @@ def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | No
     return Run(path=path, task=train["task"], label=label, seed=train["seed"], env_steps=budget,
                eval_every=train["eval_every"], eval_episodes=train["eval_episodes"],
                steps=np.array([row["env_steps"] for row in evals], dtype=float),
-               success=np.array([row["eval/success_rate"] for row in evals], dtype=float))
+               success=np.array([row[key] for row in evals], dtype=float))
 
 
-def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> list[Run]:
+def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
+              metric: str = "eval") -> list[Run]:
     """Every fine-tuning run at or below `paths`: a folder with config.json and metrics.jsonl holding online
     evaluations. Raises OGPOError when there is none."""
     found: dict[Path, Run] = {}
@@ -153,7 +158,7 @@ def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_s
         for config in sorted(path.rglob("config.json")):
             folder = config.parent.resolve()
             if folder not in found and (folder / "metrics.jsonl").exists():
-                run = load_run(folder, label_by, max_env_steps)
+                run = load_run(folder, label_by, max_env_steps, metric)
                 if run is not None:
                     found[folder] = run
     if not found:
@@ -205,6 +210,22 @@ def summarize(runs: list[Run]) -> dict:
     return summary
 
 
+def last_q_vs_mc(runs: list[Run], max_env_steps: int | None) -> tuple[list[float], list[float], list[dict]]:
+    """Pairs of each run's last evaluation (within `max_env_steps`) pooled over seeds, and each run's summary."""
+    q, mc, per_run = [], [], []
+    for run in runs:
+        evals = [e for e in read_q_vs_mc(run.path) if max_env_steps is None or e["env_steps"] <= max_env_steps]
+        if not evals or len(evals[-1]["q"]) < 2:
+            continue
+        last = evals[-1]
+        q += last["q"]
+        mc += last["mc"]
+        rq, rmc = np.asarray(last["q"]), np.asarray(last["mc"])
+        corr = float(np.corrcoef(rq, rmc)[0, 1]) if rq.std() > 0 and rmc.std() > 0 else 0.0
+        per_run.append({"env_steps": last["env_steps"], "bias": float((rq - rmc).mean()), "corr": corr})
+    return q, mc, per_run
+
+
 def plot_task(task: str, labels: dict[str, dict], path: Path, title: str | None = None) -> Path:
     """Mean success rate against env steps, one line and 95% band per label, dotted lines at the thresholds."""
     # The Figure API without pyplot: no global backend state, and it renders with Agg.
@@ -252,12 +273,23 @@ def markdown(report: dict) -> str:
     """report.md: one table per task with its plot."""
     header = ["label", "seeds", "start", "final ± 95% CI", f"final IQM [95% CI] ({MIN_IQM_SEEDS}+ seeds)",
               *(f"steps to {t:.0%} (seeds)" for t in THRESHOLDS), "dip", "env steps", "eval episodes"]
-    lines = [f"# {report['title']}", ""]
+    lines = [f"# {report['title']}", "", f"Evaluation read: `{report['metric']}/success_rate`.", ""]
     for task, entry in report["tasks"].items():
         lines += [f"## {task}", "", f"![{task}]({entry['plot']})", "",
                   "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(_row(label, s)) + " |" for label, s in entry["labels"].items()]
         lines.append("")
+        if entry.get("q_vs_mc_plot"):
+            lines += [f"Critic against Monte-Carlo returns at each run's last evaluation (target critic's Q of the "
+                      f"executed chunk vs the discounted return collected from that decision point on):", "",
+                      f"![{task} Q vs MC]({entry['q_vs_mc_plot']})", "", "| label | mean Q − return | corr(Q, return) |",
+                      "|---|---|---|"]
+            for label, s in entry["labels"].items():
+                runs = s.get("q_vs_mc") or []
+                if runs:
+                    lines.append(f"| {label} | {np.mean([r['bias'] for r in runs]):.2f} | "
+                                 f"{np.mean([r['corr'] for r in runs]):.2f} |")
+            lines.append("")
     lines.append("Success rates over seeds, each run interpolated onto a common grid up to the last env step every "
                  "seed reached. start: mean at step 0 (the BC policy); final: each seed's last evaluation; steps to "
                  "X%: first grid step where the mean curve reaches X% (seeds reaching it on their own); dip: start "
@@ -266,17 +298,24 @@ def markdown(report: dict) -> str:
 
 
 def build_report(paths: list[Path | str], out: Path | str = "report", title: str | None = None,
-                 label_by: tuple[str, ...] = (), max_env_steps: int | None = None) -> tuple[dict, str]:
-    """Find the runs under `paths` and write <task>.png, report.md and report.json into `out`; returns the report
-    and its markdown."""
-    groups = group_runs(find_runs(paths, tuple(label_by), max_env_steps))
+                 label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
+                 metric: str = "eval") -> tuple[dict, str]:
+    """Find the runs under `paths` and write <task>.png, <task>-q_vs_mc.png, report.md and report.json into `out`;
+    returns the report and its markdown."""
+    groups = group_runs(find_runs(paths, tuple(label_by), max_env_steps, metric))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps, "tasks": {}}
+    report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps,
+              "metric": metric, "tasks": {}}
     for task, labels in groups.items():
         summaries = {label: summarize(runs) for label, runs in labels.items()}
         plot = plot_task(task, summaries, out / f"{task}.png", title)
-        report["tasks"][task] = {"plot": plot.name, "labels": summaries}
+        pairs = {}
+        for label, runs in labels.items():
+            q, mc, summaries[label]["q_vs_mc"] = last_q_vs_mc(runs, max_env_steps)
+            pairs[label] = (q, mc)
+        q_plot = q_vs_mc_figure(pairs, out / f"{task}-q_vs_mc.png", f"{task}: critic vs Monte-Carlo")
+        report["tasks"][task] = {"plot": plot.name, "labels": summaries, "q_vs_mc_plot": q_plot.name if q_plot else None}
     text = markdown(report)
     (out / "report.md").write_text(text)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")

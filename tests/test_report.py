@@ -163,3 +163,26 @@ def test_max_env_steps_compares_runs_of_different_lengths_at_one_budget(tmp_path
     assert s["curve"]["env_steps"] == [0, 2000]  # seed B's last evaluation within the budget is at 3990
     assert s["final"]["values"] == [0.5, 0.5]  # each seed's last evaluation at or below 4021
     assert s["env_steps"] == [4021]
+
+
+def test_report_pools_the_last_q_vs_mc_evaluation_and_reads_the_chosen_metric(tmp_path):
+    from ogpo.report import build_report
+    from ogpo.train.rundir import write_q_vs_mc
+
+    for seed, bias in ((0, 1.0), (1, 3.0)):
+        run = write_run(tmp_path / f"seed{seed}", SEED_A, seed=seed)
+        write_q_vs_mc(run, 0, [(0.0, -5.0), (1.0, -4.0)])  # an earlier evaluation: not the one reported
+        write_q_vs_mc(run, 8003, [(mc + bias, mc) for mc in (-3.0, -2.0, -1.0)])
+        rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+        for row in rows:
+            if "eval/success_rate" in row:
+                row["eval_acting/success_rate"] = 1.0
+        (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    report, text = build_report([tmp_path], tmp_path / "out")
+    entry = report["tasks"]["toy-pointmaze"]
+    per_run = entry["labels"]["ogpo+"]["q_vs_mc"]
+    assert [r["bias"] for r in per_run] == [1.0, 3.0] and all(r["corr"] == pytest.approx(1.0) for r in per_run)
+    assert (tmp_path / "out" / entry["q_vs_mc_plot"]).exists() and "| ogpo+ | 2.00 | 1.00 |" in text
+    acting, _ = build_report([tmp_path], tmp_path / "acting", metric="eval_acting")
+    assert acting["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]["final"]["mean"] == 1.0
+    assert "steps to 95%" in text
