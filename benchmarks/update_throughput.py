@@ -494,6 +494,7 @@ STEP_VARIANTS: dict[str, dict] = {
     "legacy recipe, fp32": {"actor.act_best_of_n": 1, "critic.success_batch": "half"},
     "authors' recipe, fp32": {},
     "authors' recipe, bf16": {"train.precision": "bf16"},
+    "authors' recipe, bf16, inductor": {"train.precision": "bf16", "train.compile": "inductor"},
 }
 
 
@@ -504,7 +505,7 @@ def run_env_step(preset: str, device: torch.device, repeats: int, warmup: int) -
     rows = []
     for label, overrides in STEP_VARIANTS.items():
         algo, replay = build(preset, "ogpo+", device, overrides=overrides)
-        ms = update_medians(algo, replay, device, repeats, warmup)
+        ms = update_medians(algo, replay, device, repeats, max(warmup, 3))  # compilation happens in the warm-up
         t, horizon = algo.cfg.train, algo.policy.horizon
         obs = replay.sample_obs(t.num_envs)
         act_ms = median_time(lambda: algo.act(obs, "sde"), device, repeats, warmup) * 1e3

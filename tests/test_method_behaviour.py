@@ -6,7 +6,8 @@
 
 Budgets (measured on this CPU, torch threads = 1): POINTMAZE below, 4000 env steps per method (~10-40 s
 each). Method-specific overrides:
-- `ogpo`: the paper's actor EMA tau 0.005 instead of the preset's 0.05. The EMA policy is PPO's old policy, so
+- `ogpo`: the paper's actor EMA tau 0.005 instead of the cpu preset's 0.02 (this toy used to run 0.05, with which
+  plain OGPO collapsed to 0.0). The EMA policy is PPO's old policy, so
   tau sets how far the policy may drift per update; at 0.05, advantages from the young critic (still far from
   its values) random-walk plain OGPO off the route to 0.0 success. OGPO+'s success-buffer cloning anchors it.
 - `dppo`: 20 chunks per env per rollout, minibatch 64, 4 epochs, actor lr 1e-4 (DPPO's Gym setting; its robomimic
@@ -19,9 +20,14 @@ Claim asserted ("improves"): final success >= BC success + 4/32 (four more of th
 succeed, so one or two lucky episodes do not count) and final mean return > BC mean return. DSRL (frozen base):
 final return >= BC return (it cannot fall below its base; measured it improves too).
 
-Measured (BC start: success 0.375, return -85.0; `pytest -s` prints them): ogpo 0.50 / -81.8, ogpo+ 0.72 /
--72.8, ogpo+ca 0.53 / -79.6, awr 0.84 / -66.8, fpo 0.72 / -72.8, calql 0.53 / -75.8, wsrl 0.56 / -77.9, dppo
-0.59 / -77.0 (at 20k steps), dsrl 0.62 / -69.2 hold the claim. Documented expectations that do NOT hold at any
+Measured at the authors' recipe (best-of-N 8 acting, extra success-buffer critic updates; BC start: success
+0.25, return -92.9; `pytest -s` prints them): ogpo 0.44 / -88.6, ogpo+ 0.50 / -88.5, ogpo+ca 0.53 / -88.4, awr
+(one-sample acting, below) 0.44 / -85.4, fpo 0.47 / -90.7, calql 0.375 / -85.3, wsrl 0.50 / -83.6, dppo 0.44 /
+-85.4 (at 20k steps), dsrl 0.875 / -57.7 hold the claim. Before the recipe (one SDE sample per chunk, actor lr
+3e-4 and EMA 0.05 for this toy), from a BC start of 0.375: ogpo+ 0.72, awr 0.84.
+- `awr` acts with one SDE sample (`actor.act_best_of_n 1`): with best-of-N acting it reached only 0.34 at 4k
+  env steps and fell to 0.06 at 8k.
+Documented expectations that do NOT hold at any
 budget affordable here (marked xfail(strict=True), so a change that makes them pass is noticed):
 - bptt -> 0.0 / -100 (the paper expects BPTT to fail);
 - qc -> 0.0 / -100 and expo -> 0.0 / -100: both act by argmax of Q over samples of a base policy that is cloned
@@ -106,6 +112,7 @@ METHOD_OVERRIDES = {
     "dppo": {"dppo.rollout_steps": 20, "dppo.batch_size": 64, "dppo.epochs": 4, "dppo.actor_lr": 1e-4,
              "train.env_steps": 20_000},
     "ogpo": {"actor.tau": 0.005},
+    "awr": {"actor.act_best_of_n": 1},
     "calql": {"calql.critic_pretrain_steps": 200},
     "wsrl": {"calql.critic_pretrain_steps": 200},
 }

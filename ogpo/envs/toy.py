@@ -146,7 +146,9 @@ register(Task(
                        "pretrain.eval_episodes": 32, "pretrain.num_demos": 100, "train.num_envs": 8,
                        "train.env_steps": 8000, "train.warmup_env_steps": 500, "train.utd": 0.25,
                        "train.eval_every": 2000, "train.checkpoint_every": 4000, "train.log_every": 500,
-                       "actor.num_states": 32, "actor.group_size": 8, "actor.lr": 3e-4, "actor.lr_warmup": 50,
-                       "actor.tau": 0.05}
+                       "actor.num_states": 32, "actor.group_size": 8}
               for preset in ("cpu", "paper")},
+    # The actor's learning rate, warm-up and EMA are the preset's (paper: 4.5e-5, 2000 updates, 0.005; cpu: 1e-4,
+    # 200, 0.02), so the toy tests the method as specified; it used to run 3e-4, 50 and 0.05, with which plain
+    # OGPO collapsed.
 ))
