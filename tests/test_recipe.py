@@ -13,7 +13,8 @@ from ogpo.config import build_config
 from ogpo.critics import random_head_min
 from ogpo.data.demoset import DemoSet
 from ogpo.normalization import Normalizer
-from ogpo.train.online import demo_rewards, with_success_bonus
+from ogpo.train.evaluate import with_success_bonus
+from ogpo.train.online import demo_rewards
 from test_ogpo_math import tiny_algo
 
 
@@ -98,6 +99,7 @@ def test_success_bonus_lands_on_success_steps_online_and_in_demos():
     terminated = success.copy()
     np.testing.assert_array_equal(with_success_bonus(rewards, success, terminated, 5.0),
                                   [[-1, -1, 4], [-1, -1, -1]])
+    assert with_success_bonus(rewards.astype(np.float32), success, terminated, 5.0).dtype == np.float32  # as stored
     demos = DemoSet(np.zeros((5, 1)), np.zeros((5, 1)), np.array([-1, -1, 0, -1, -1.0]), np.array([3, 5]),
                     np.array([True, False]), source="test")
     np.testing.assert_array_equal(demo_rewards(demos, 5.0), [-1, -1, 5, -1, -1])
@@ -209,3 +211,24 @@ def test_value_probe_pairs_each_decision_with_its_monte_carlo_return():
     assert len(probe.pairs) == 6 * len(per_episode)
     np.testing.assert_allclose(sorted(m for _, m in probe.pairs), sorted(per_episode * 6), rtol=1e-6)
     assert result["q_vs_mc/bias"] == pytest.approx(-3.0 - np.mean(per_episode))
+
+
+def test_success_bonus_reaches_the_replay_buffer_through_the_loop(tmp_path):
+    """A short toy-pointmaze fine-tuning with train.success_bonus 5: stored success steps carry 0 + 5."""
+    from test_pipeline import POINTMAZE_SMALL
+
+    from ogpo.envs.registry import get_task
+    from ogpo.train.checkpoint import load_checkpoint
+    from ogpo.train.online import finetune
+    from ogpo.train.pretrain import pretrain
+
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides={
+        **POINTMAZE_SMALL, "train.env_steps": 600, "train.success_bonus": 5.0, "pretrain.max_steps": 1500,
+        "pretrain.eval_every": 1500})
+    pretrain(cfg, tmp_path / "bc", get_task("toy-pointmaze").expert(20, 0), progress=False)
+    finetune(cfg, tmp_path / "ft", init_checkpoint=tmp_path / "bc", progress=False)
+    _, states = load_checkpoint(tmp_path / "ft", groups=("buffer",))
+    rewards, success, terminated, count = (states["buffer"][k] for k in ("rewards", "success", "terminated", "count"))
+    written = torch.arange(rewards.shape[1]) < count[:, None]
+    ends = success & terminated
+    assert ends.any() and (rewards[ends] == 5.0).all() and (rewards[written & ~ends] == -1.0).all()

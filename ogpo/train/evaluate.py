@@ -26,7 +26,7 @@ from ogpo.train.checkpoint import load_checkpoint
 
 def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
     """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
-    return rewards + bonus * (success & terminated) if bonus else rewards
+    return (rewards + bonus * (success & terminated)).astype(rewards.dtype) if bonus else rewards
 
 
 def discounted_returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
