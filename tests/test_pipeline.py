@@ -246,3 +246,13 @@ def test_demos_enter_the_replay_buffer_only_when_asked(tmp_path, pointmaze_bc):
     demo_success_steps = int(states["buffer"]["success"][-1].sum())
     starts, ends = demos.episode_starts, demos.episode_ends
     assert demo_success_steps == int(sum(e - s for s, e, ok in zip(starts, ends, demos.success) if ok))
+
+
+def test_pretrain_refuses_zero_evaluation_episodes(tmp_path, capsys):
+    cfg = build_config("cpu", task="toy-pointmaze", overrides={**POINTMAZE_SMALL, "pretrain.eval_episodes": 0})
+    with pytest.raises(OGPOError, match="pretrain.eval_episodes is 0.*evaluate at least 1 episode"):
+        pretrain(cfg, tmp_path / "bc", get_task("toy-pointmaze").expert(2, 0), progress=False)
+    assert not (tmp_path / "bc").exists()  # refused before anything is written
+    assert main(["pretrain", "--task", "toy-pointmaze", "--pretrain.eval_episodes", "0", "--run-dir",
+                 str(tmp_path / "cli")]) != 0
+    assert "pretrain.eval_episodes is 0" in capsys.readouterr().err

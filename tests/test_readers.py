@@ -128,7 +128,7 @@ def test_robomimic_round_trip(tmp_path: Path) -> None:
     rewards = -np.ones(12)
     rewards[[5, 6]] = 0.0  # episode 1 succeeds on its last two steps
     demos = DemoSet(rng.normal(size=(12, 19)), rng.uniform(-1, 1, size=(12, 7)), rewards, ends,
-                    [False, True, True], "mine")  # episode 2 succeeded without a success-step reward
+                    [False, True, False], "mine", model_xml="<mujoco model='base'/>")
     states = [rng.normal(size=(n, 5)) for n in np.diff(np.concatenate([[0], ends]))]
     path = tmp_path / "out" / "demos.hdf5"
     keys = [("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 2), ("object", 10)]
@@ -141,10 +141,17 @@ def test_robomimic_round_trip(tmp_path: Path) -> None:
     with h5py.File(path) as f:  # robomimic's own conventions in the file
         assert f["data"].attrs["total"] == 12 and f["data/demo_1"].attrs["num_samples"] == 4
         np.testing.assert_array_equal(f["data/demo_1/rewards"][()], [0, 0, 1, 1])
-        np.testing.assert_array_equal(f["data/demo_0/dones"][()], [0, 0, 0])
+        # robomimic's done mode 2: the success steps and every episode's last step
+        np.testing.assert_array_equal(f["data/demo_0/dones"][()], [0, 0, 1])
+        np.testing.assert_array_equal(f["data/demo_1/dones"][()], [0, 0, 1, 1])
+        assert all(f[f"data/demo_{e}"].attrs["model_file"] == "<mujoco model='base'/>" for e in range(3))
         np.testing.assert_array_equal(f["data/demo_2/states"][()], states[2])
         np.testing.assert_array_equal(f["data/demo_0/next_obs/object"][()][:2], f["data/demo_0/obs/object"][()][1:])
     assert [p.name for p in path.parent.iterdir()] == ["demos.hdf5"]  # no temp file left behind
+    assert back.model_xml == "<mujoco model='base'/>"
+    unmarked = DemoSet(demos.observations, demos.actions, demos.rewards, ends, [False, True, True], "mine")
+    with pytest.raises(OGPOError, match=r"episodes \[2\] are marked successful without a success-step reward"):
+        write_robomimic_hdf5(tmp_path / "bad.hdf5", unmarked, ENV_ARGS, keys)
 
 
 def test_robomimic_writer_refuses_rewards_it_cannot_store(tmp_path: Path) -> None:
@@ -457,3 +464,18 @@ def test_missing_robomimic_key_is_named(robomimic_file) -> None:
         del f["data/demo_2/actions"]
     with pytest.raises(OGPOError, match=r"/data/demo_2 lacks `actions`"):
         read_demos(path)
+
+
+def test_minari_success_at_reset_does_not_count(tmp_path: Path) -> None:
+    """Minari stores T+1 info rows (reset, then after each step): a True only in the reset row is no success,
+    while a True in a step row is."""
+    rng = np.random.default_rng(5)
+    episodes = []
+    for flagged_row in (0, 3):
+        success = np.zeros(6, dtype=bool)
+        success[flagged_row] = True
+        episodes.append({"observations": rng.normal(size=(6, 39)), "actions": rng.normal(size=(5, 28)),
+                         "rewards": rng.normal(size=5), "terminations": np.zeros(5, dtype=bool),
+                         "truncations": np.eye(5, dtype=bool)[4], "infos/success": success})
+    write_public_minari(tmp_path / "data", episodes, {"dataset_id": "D4RL/door/human-v2"}, False)
+    np.testing.assert_array_equal(read_demos(tmp_path).success, [False, True])

@@ -6,6 +6,8 @@ import copy
 import subprocess
 import sys
 
+import json
+
 import numpy as np
 import pytest
 
@@ -123,15 +125,44 @@ def test_a_file_from_another_environment_is_refused(tmp_path) -> None:
 def test_scripted_demos_are_written_as_robomimic_hdf5_and_read_back(tmp_path) -> None:
     from ogpo.cli import main
 
-    assert main(["demos", "--task", "lift", "--episodes", "2", "--out", str(tmp_path / "lift.hdf5")]) == 0
+    import h5py
+    import robosuite
+
+    path = tmp_path / "lift.hdf5"
+    assert main(["demos", "--task", "lift", "--episodes", "10", "--out", str(path)]) == 0
     task = get_task("lift")
-    demos = read_demos(tmp_path / "lift.hdf5", task)
-    again = task.expert(2, 0)
+    demos = read_demos(path, task)
+    again = task.expert(10, 0)
     np.testing.assert_array_equal(demos.observations, again.observations)
     np.testing.assert_array_equal(demos.actions, again.actions)
     np.testing.assert_array_equal(demos.rewards, again.rewards)
     np.testing.assert_array_equal(demos.sim_states, again.sim_states)
-    assert demos.success.all() and demos.env_meta == default_env_args("lift")
+    assert demos.success.all() and demos.env_meta == {**default_env_args("lift"), "env_version": robosuite.__version__}
+    # Read the way robomimic's tools do. SequenceDataset(filter_by_attribute="train"): the mask's demo names, then
+    # per demo its num_samples, obs/<key>, actions, rewards and dones.
+    with h5py.File(path) as f:
+        train = [name.decode("utf-8") for name in np.array(f["mask/train"][:])]
+        valid = [name.decode("utf-8") for name in np.array(f["mask/valid"][:])]
+        assert len(valid) == 1 and len(train) == 9 and set(train) | set(valid) == set(f["data"])
+        for name in train:
+            demo = f[f"data/{name}"]
+            steps = demo.attrs["num_samples"]
+            assert all(demo[f"obs/{key}"].shape[0] == steps for key in ("robot0_eef_pos", "object"))
+            assert demo["actions"].shape == (steps, 7) and demo["dones"][-1] == 1 and demo["rewards"][-1] == 1
+        # playback_dataset.py / dataset_states_to_obs.py: env_args (with env_version), then per demo the model XML
+        # and the simulator states to reset to.
+        env_meta = json.loads(f["data"].attrs["env_args"])
+        assert env_meta["env_name"] == "Lift" and env_meta["env_version"] == robosuite.__version__
+        xml = f["data/demo_0"].attrs["model_file"]
+        assert xml.startswith("<mujoco") and f["data/demo_0/states"].shape[0] == f["data/demo_0"].attrs["num_samples"]
+    env = task.make_env()  # the stored XML rebuilds the same model: reset to a stored state, step, compare
+    try:
+        env.sim_env.reset_from_xml_string(xml)
+        env.sim_env.sim.set_state_from_flattened(demos.sim_states[0])
+        env.sim_env.sim.forward()
+        np.testing.assert_allclose(env.sim_state(), demos.sim_states[0], atol=1e-9)
+    finally:
+        env.close()
 
 
 @pytest.mark.parametrize("name", list(SIZES))

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib
 from pathlib import Path
+
+import numpy as np
 from typing import TYPE_CHECKING
 
 from ogpo import OGPOError
@@ -121,9 +123,17 @@ def read_demos(path: Path | str, task: Task | None = None, filter: str | None = 
     return demos
 
 
+def train_valid_split(num_episodes: int, valid_ratio: float = 0.1, seed: int = 0) -> dict[str, list[int]]:
+    """robomimic's usual `mask/train` / `mask/valid` split (its `split_train_val_from_hdf5`): int(ratio * E)
+    episodes drawn at random (fixed seed) for validation, the rest for training."""
+    valid = np.sort(np.random.default_rng(seed).permutation(num_episodes)[: int(valid_ratio * num_episodes)])
+    return {"train": sorted(set(range(num_episodes)) - set(valid.tolist())), "valid": valid.tolist()}
+
+
 def write_demos(path: Path | str, demos: DemoSet) -> Path:
     """Write locally generated demonstrations in the format the file suffix names, so `read_demos` reads them back:
-    `.npz` OGBench, `.hdf5` robomimic (environment from `demos.env_meta`), `.zarr` diffusion_policy."""
+    `.npz` OGBench, `.hdf5` robomimic (environment from `demos.env_meta`, with robomimic's 90/10 `mask/train` and
+    `mask/valid`), `.zarr` diffusion_policy."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".npz":
@@ -140,7 +150,7 @@ def write_demos(path: Path | str, demos: DemoSet) -> Path:
         if demos.sim_states is not None:
             states = [demos.sim_states[s:e] for s, e in zip(demos.episode_starts, demos.episode_ends)]
         keys = low_dim_obs_keys(1 if isinstance(robots, str) else len(robots), demos.obs_dim)
-        write_robomimic_hdf5(path, demos, demos.env_meta, keys, states)
+        write_robomimic_hdf5(path, demos, demos.env_meta, keys, states, train_valid_split(demos.num_episodes))
     elif path.suffix == ".zarr":
         from ogpo.data.dp_zarr import write_diffusion_policy_zarr
 

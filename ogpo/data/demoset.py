@@ -28,6 +28,8 @@ class DemoSet:
     """Environment metadata the file carries (robomimic `env_args`), used to rebuild the exact environment."""
     sim_states: np.ndarray | None = None
     """[N, S] simulator states of every step where the source has them (robomimic `states`), for replay."""
+    model_xml: str | None = None
+    """MJCF XML of the simulator model the episodes ran in (robomimic's per-demo `model_file`), for replay."""
 
     def __post_init__(self) -> None:
         self.observations = np.asarray(self.observations, dtype=np.float32)

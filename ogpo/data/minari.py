@@ -82,7 +82,7 @@ def read_minari(path: str | os.PathLike, obs_key: str = "observation") -> DemoSe
 
     Policy observations are the T states each action was taken from, so each episode's final observation row is
     dropped. Rewards stay as the file has them (Kitchen: subtasks newly completed per step; Adroit: dense).
-    success[e] = any `infos/success` when the episode records it (Adroit), else any termination (Kitchen
+    success[e] = any `infos/success` of steps 1..T when the episode records it (Adroit; row 0 is the reset), else any termination (Kitchen
     terminates once all its subtasks are done). `env_meta` is `metadata.json` when present.
     """
     path = os.fspath(path)
@@ -120,7 +120,9 @@ def read_minari(path: str | os.PathLike, obs_key: str = "observation") -> DemoSe
                 )
             infos = episode.get("infos")
             if isinstance(infos, h5py.Group) and isinstance(infos.get("success"), h5py.Dataset):
-                success.append(bool(np.any(infos["success"][()])))
+                flags = infos["success"][()]
+                # Minari records infos at reset and after each step (T+1 rows): the reset row is no success.
+                success.append(bool(np.any(flags[1:] if len(flags) == steps + 1 else flags)))
             else:
                 success.append(bool(np.any(terminations)))
             obs.append(rows[:-1])

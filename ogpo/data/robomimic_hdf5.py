@@ -89,8 +89,10 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
                         obs_keys: list[str] | None = None) -> DemoSet:
     """Load a robomimic hdf5 as a DemoSet whose observations concatenate `obs_keys` (default: the low-dim order).
 
-    success[e] is whether the episode reached a file reward >= 1 or ends with `dones` = 1. `env_meta` is the
-    parsed `env_args`, from which the robosuite environment is rebuilt exactly.
+    success[e] is whether the episode reached a file reward >= 1. `dones` does not say it: robomimic's done mode 2
+    (the usual one) also marks the last step of every episode, failed or not. `env_meta` is the parsed
+    `env_args`, from which the robosuite environment is rebuilt exactly; `model_xml` the first demo's
+    `model_file` attribute where present.
     """
     path = os.fspath(path)
     with _open(path) as file:
@@ -104,7 +106,7 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
             env_meta = json.loads(data.attrs["env_args"])
         except ValueError as exc:
             raise OGPOError(f"{path}: attribute data.env_args is not valid JSON; the file is damaged.") from exc
-        obs, actions, rewards, lengths, success, states = [], [], [], [], [], []
+        obs, actions, rewards, lengths, success, states, model_xml = [], [], [], [], [], [], None
         for name in _demo_names(path, file, filter):
             demo = data[name]
             if "obs" not in demo:
@@ -119,19 +121,19 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
                 raise OGPOError(f"{path}: {demo.name} has arrays of different lengths or no steps "
                                 f"(actions {steps}, rewards {len(file_reward)}, obs "
                                 f"{[len(p) for p in parts]}); the file is damaged.")
-            # `dones` is optional: success also shows in the rewards.
-            ends_done = "dones" in demo and demo["dones"][-1] >= 1
+            if model_xml is None and "model_file" in demo.attrs:
+                model_xml = str(demo.attrs["model_file"])
             obs.append(np.concatenate([p.reshape(steps, -1) for p in parts], axis=1))  # [T, O]
             actions.append(act)
             rewards.append(np.where(file_reward >= 1, 0.0, -1.0))
             lengths.append(steps)
-            success.append(bool((file_reward >= 1).any() or ends_done))
+            success.append(bool((file_reward >= 1).any()))
             states.append(demo["states"][()] if "states" in demo else None)
 
     source = f"{path} (robomimic hdf5" + (f", filter {filter}" if filter else "") + ")"
     sim_states = np.concatenate(states) if all(s is not None for s in states) else None  # [N, S]
     return DemoSet(np.concatenate(obs), np.concatenate(actions), np.concatenate(rewards), np.cumsum(lengths),
-                   np.array(success), source, env_meta, sim_states)
+                   np.array(success), source, env_meta, sim_states, model_xml)
 
 
 def low_dim_obs_keys(num_robots: int, obs_dim: int) -> list[tuple[str, int]]:
@@ -151,10 +153,14 @@ def write_robomimic_hdf5(
 ) -> None:
     """Write `demos` as a robomimic hdf5, splitting observation columns into `obs_keys` (name, width) in order.
 
-    `states` ([T_e, S] per episode) are stored only when given. `masks` maps a filter name to episode indices.
-    `next_obs` is each episode's observations shifted by one, repeating its last row (the observation after the
-    final action is not in a DemoSet). Rewards must follow the ogpo convention (-1, or 0 on success steps), and
-    an episode with a 0 reward must be marked successful, since robomimic encodes success in the reward.
+    `states` ([T_e, S] per episode) are stored only when given, and so is `demos.model_xml` as every demo's
+    `model_file` attribute (robomimic's playback and re-rendering scripts read it). `masks` maps a filter name
+    to episode indices. `dones` follows robomimic's done mode 2: 1 on the success step and on the last step of
+    every episode. `rewards` are robomimic's sparse 0/1. One difference from files robomimic records:
+    `next_obs` is each episode's observations shifted by one, repeating its last row, since the observation
+    after the final action is not in a DemoSet. Rewards must follow the ogpo convention (-1, or 0 on success
+    steps), and an episode is marked successful exactly when it has a 0 reward, since robomimic encodes success
+    in the reward alone.
     """
     path = os.fspath(path)
     widths = [width for _, width in obs_keys]
@@ -166,9 +172,10 @@ def write_robomimic_hdf5(
                         f"are not all -1 or 0 (the ogpo success convention); they would be lost.")
     starts, ends = demos.episode_starts, demos.episode_ends
     reached = np.maximum.reduceat(demos.rewards == 0.0, starts)  # [E] any success step
-    if np.any(reached & ~demos.success):
-        raise OGPOError(f"cannot write {path}: episodes {np.flatnonzero(reached & ~demos.success)[:5].tolist()} "
-                        f"have success-step rewards (0) but are marked unsuccessful.")
+    if np.any(reached != demos.success):
+        raise OGPOError(f"cannot write {path}: episodes {np.flatnonzero(reached != demos.success)[:5].tolist()} "
+                        f"are marked successful without a success-step reward (0), or the reverse; robomimic "
+                        f"records success only as that reward.")
     for name, episodes in (masks or {}).items():
         if not all(0 <= e < demos.num_episodes for e in episodes):
             raise OGPOError(f"cannot write {path}: mask {name!r} lists episodes outside 0..{demos.num_episodes - 1}.")
@@ -194,11 +201,13 @@ def write_robomimic_hdf5(
                     demo.create_dataset(f"next_obs/{key}", data=next_obs[:, lo:hi])
                 demo.create_dataset("actions", data=demos.actions[start:end])
                 demo.create_dataset("rewards", data=(demos.rewards[start:end] == 0.0).astype(np.float64))
-                dones = np.zeros(end - start, dtype=np.int64)
-                dones[-1] = int(demos.success[e])
+                dones = (demos.rewards[start:end] == 0.0).astype(np.int64)
+                dones[-1] = 1
                 demo.create_dataset("dones", data=dones)
                 if states is not None:
                     demo.create_dataset("states", data=np.asarray(states[e]))
+                if demos.model_xml is not None:
+                    demo.attrs["model_file"] = demos.model_xml
             for name, episodes in (masks or {}).items():
                 file.create_dataset(f"mask/{name}", data=np.array([f"demo_{e}" for e in episodes], dtype="S"))
         with open(tmp_path, "rb+") as f:

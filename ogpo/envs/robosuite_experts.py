@@ -35,6 +35,7 @@ At noise std 0.2 (20 episodes, seed 0) lift and can still succeed 20/20, square 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -402,13 +403,18 @@ def expert_demos(name: str, num_episodes: int, seed: int, noise_std: float = DEF
     """
     if name not in EXPERTS:
         raise OGPOError(f"no scripted robosuite expert for task {name!r}; there are experts for {', '.join(EXPERTS)}")
+    import robosuite  # the task's env has imported it already
+
     task = get_task(name)
     env = task.make_env()
     expert = EXPERTS[name](env.sim_env)
-    return rollout_demos(
+    # The model is compiled once per env (`hard_reset=False`), so one MJCF serves every episode as `model_file`.
+    model_xml = env.sim_env.sim.model.get_xml()
+    demos = rollout_demos(
         env, lambda obs, info, seed: expert.reset(), lambda obs, info: expert.act(), num_episodes, seed, noise_std,
         task.max_episode_steps, (-1.0, 1.0),
         (f"{name} robosuite scripted expert demonstrations ({num_episodes} episodes, seed {seed}, "
          f"noise std {noise_std})"),
-        sim_state=env.sim_state, env_meta=env.env_args,
+        sim_state=env.sim_state, env_meta={**env.env_args, "env_version": robosuite.__version__},
     )
+    return dataclasses.replace(demos, model_xml=model_xml)

@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
+from ogpo import OGPOError
 from ogpo.algos.base import check_finite
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
@@ -28,6 +29,9 @@ from ogpo.utils import seed_everything, task_metadata
 def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: bool = True) -> dict:
     """Returns a summary with the checkpoint path, BC steps and the last evaluated success."""
     p, t = cfg.pretrain, cfg.train
+    if p.eval_episodes < 1:
+        raise OGPOError(f"pretrain.eval_episodes is {p.eval_episodes}: clip-BC stops on evaluated success and the "
+                        "checkpoint records it, so evaluate at least 1 episode (50 for a 2%-resolution estimate)")
     task = get_task(t.task).in_env(demos.env_meta)
     demos.check_matches(task.obs_dim, task.act_dim, task.name)
     seed_everything(t.seed, t.threads)
