@@ -10,3 +10,9 @@ __version__ = "0.1.0"
 
 class OGPOError(RuntimeError):
     """An error whose message tells the user what is wrong and how to fix it."""
+
+
+class Interrupted(OGPOError):
+    """A run stopped on SIGTERM or SIGINT after writing a checkpoint; `ogpo` exits with `EXIT_CODE`."""
+
+    EXIT_CODE = 75  # EX_TEMPFAIL: try again later (resume)

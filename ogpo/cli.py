@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from ogpo import OGPOError
+from ogpo import Interrupted, OGPOError
 
 # Demonstrations, training envs (seed), evaluation (seed + 1) and the final demo evaluation use disjoint reset
 # seeds, so no evaluated episode starts from a demonstrated initial state.
@@ -118,9 +118,11 @@ def cmd_finetune(args) -> dict:
     from ogpo.train.online import finetune
 
     if args.resume:
-        summary = finetune(None, args.resume, resume=True)  # the run's own config.json is used
+        summary = finetune(None, args.resume, resume=True, checkpoint=args.checkpoint)  # the run's own config
         print(json.dumps({"run_dir": args.resume, **summary}))
         return summary
+    if args.checkpoint:
+        raise OGPOError("--checkpoint picks the checkpoint to resume from: pass it with --resume RUN_DIR")
     if not args.policy:
         raise OGPOError("pass --policy BC_RUN_DIR (from `ogpo pretrain`) or --resume RUN_DIR")
     cfg = finetune_config(args, args.policy)
@@ -236,7 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
     p.add_argument("--algo", help="ogpo | ogpo+ | ogpo+ca (default ogpo+)")
     p.add_argument("--policy", help="BC run directory or checkpoint")
-    p.add_argument("--resume", help="run directory to continue from its latest checkpoint")
+    p.add_argument("--resume", help="run directory to continue from its newest intact checkpoint")
+    p.add_argument("--checkpoint", help="with --resume: continue from this checkpoint (a name under RUN/checkpoints, "
+                                        "e.g. 40000) instead of the newest intact one")
     p.add_argument("--demos", help="demonstrations for train.demos_in_buffer and for the offline critic pretraining "
                    "of calql and wsrl; default: the BC run's demonstration file (<policy>/<task demo_file>)")
     p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
@@ -300,6 +304,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
+    except Interrupted as err:
+        print(f"ogpo: {err}", file=sys.stderr)
+        return Interrupted.EXIT_CODE
+    except KeyboardInterrupt as err:  # a second SIGINT / SIGTERM: no checkpoint was written for this stop
+        print(f"ogpo: interrupted ({err or 'KeyboardInterrupt'}); resume from the run's last checkpoint", file=sys.stderr)
+        return 130
     except OGPOError as err:
         print(f"ogpo: error: {err}", file=sys.stderr)
         return 2

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import random
+import signal
+import threading
 
 import numpy as np
 import torch
@@ -23,3 +25,29 @@ def task_metadata(task: Task) -> dict:
     return {"name": task.name, "suite": task.suite, "obs_dim": task.obs_dim, "act_dim": task.act_dim,
             "max_episode_steps": task.max_episode_steps, "reward": task.reward,
             "action_low": task.action_low, "action_high": task.action_high, "env_meta": task.env_meta}
+
+
+class StopSignals:
+    """SIGTERM and SIGINT (cluster preemption, `ray cancel`, Ctrl-C) ask a long loop to stop at its next safe
+    point: the first sets `requested` to the signal's name, which the loop polls; a second raises
+    KeyboardInterrupt at once. Handlers are installed only in the main thread and restored on exit."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGINT)
+
+    def __init__(self) -> None:
+        self.requested: str | None = None
+        self._previous: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested is not None:
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}: stopping at once")
+        self.requested = signal.Signals(signum).name
+
+    def __enter__(self) -> "StopSignals":
+        if threading.current_thread() is threading.main_thread():
+            self._previous = {sig: signal.signal(sig, self._handle) for sig in self.SIGNALS}
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)

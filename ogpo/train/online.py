@@ -12,6 +12,7 @@ resumed run continues exactly as an uninterrupted one (same env seeds, RNG, buff
 from __future__ import annotations
 
 import random
+import sys
 import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
@@ -21,7 +22,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ogpo import OGPOError
+from ogpo import Interrupted, OGPOError
 from ogpo.algos import NonFiniteLossError, make_algorithm
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import RunConfig
@@ -30,12 +31,12 @@ from ogpo.envs.registry import task_from_metadata
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
-from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
+from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs, with_success_bonus
 from ogpo.critics import aggregate
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
-from ogpo.utils import seed_everything, task_metadata
+from ogpo.utils import StopSignals, seed_everything, task_metadata
 
 
 @dataclass
@@ -111,10 +112,16 @@ def acting_policy_name(algo) -> str:
 
 
 def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str | None = None, resume: bool = False,
-             demos: DemoSet | None = None, progress: bool = True, stop_after_env_steps: int | None = None) -> dict:
-    """Fine-tune from a BC checkpoint (or resume `run_path`). `stop_after_env_steps` simulates an interruption."""
+             demos: DemoSet | None = None, progress: bool = True, stop_after_env_steps: int | None = None,
+             checkpoint: str | None = None) -> dict:
+    """Fine-tune from a BC checkpoint (or resume `run_path` from its newest intact checkpoint, or from the one
+    named `checkpoint`). `stop_after_env_steps` simulates an interruption."""
     if resume:
-        meta, states = load_checkpoint(run_path)
+        resolved = find_checkpoint(run_path, checkpoint)
+        for skipped, why in resolved.skipped:
+            print(f"ogpo: skipping damaged checkpoint {skipped}: {why}; resuming from {resolved.path.name}",
+                  file=sys.stderr)
+        meta, states = load_checkpoint(run_path, resolved=resolved)
         run = RunDir.open_existing(run_path, purge_step=meta["loop"]["env_steps"])
         cfg = run.cfg  # a resumed run always continues under its own resolved config
         run.truncate_rows(meta["metric_rows"])
@@ -231,14 +238,24 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     bar = tqdm(total=t.env_steps, initial=min(state.env_steps, t.env_steps), desc=f"{t.algo} {task.name}",
                disable=not progress, mininterval=2, unit="step")
     draining = False
+    stop = StopSignals()
     try:
+        stop.__enter__()
         while not state.complete and (state.env_steps < t.env_steps or draining):
+            if stop.requested and not draining:  # SIGTERM / SIGINT: checkpoint at the next episode boundaries
+                envs.drain()
+                draining = True
             if draining and envs.all_idle:
-                if state.env_steps >= t.env_steps:
+                if state.env_steps >= t.env_steps and not stop.requested:
                     break  # the final checkpoint follows the final evaluation below
                 log_train()
+                if not stop.requested:  # the checkpoint records the cadence it resumes with
+                    state.next_checkpoint += t.checkpoint_every
                 checkpoint()
-                state.next_checkpoint += t.checkpoint_every
+                if stop.requested:
+                    raise Interrupted(
+                        f"stopped by {stop.requested} at env step {state.env_steps}; checkpoint written: "
+                        f"{run.checkpoints / str(state.env_steps)}. Resume with `ogpo finetune --resume {run.path}`")
                 draining = False
                 envs.start()
                 if stop_after_env_steps is not None and state.env_steps >= stop_after_env_steps:
@@ -292,6 +309,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         raise NonFiniteLossError(f"{err} (at env step {state.env_steps}; {where}; resume with "
                                  f"`ogpo finetune --resume {run.path}`)") from err
     finally:
+        stop.__exit__()
         bar.close()
         envs.close()
         eval_envs.close()

@@ -1,0 +1,141 @@
+"""Runs that survive what machines do: damaged checkpoints are skipped on resume, a chosen checkpoint can be
+resumed, a full disk loses nothing already saved, and SIGTERM stops with a checkpoint and a distinct exit code."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from ogpo import OGPOError
+from ogpo.config import build_config
+from ogpo.envs.registry import get_task
+from ogpo.train import checkpoint as checkpoint_module
+from ogpo.train.checkpoint import find_checkpoint, load_checkpoint
+from ogpo.train.online import finetune
+from ogpo.train.pretrain import pretrain
+from test_pipeline import POINTMAZE_SMALL, _comparable
+
+RELIABLE = {**POINTMAZE_SMALL, "train.checkpoint_every": 300, "train.keep_checkpoints": 3}
+
+
+@pytest.fixture(scope="module")
+def bc(tmp_path_factory):
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=RELIABLE)
+    path = tmp_path_factory.mktemp("bc")
+    pretrain(cfg, path, get_task("toy-pointmaze").expert(20, 0), progress=False)
+    return cfg, path
+
+
+@pytest.fixture(scope="module")
+def full_run(bc, tmp_path_factory):
+    cfg, bc_path = bc
+    path = tmp_path_factory.mktemp("full") / "run"
+    return finetune(cfg, path, init_checkpoint=bc_path, progress=False), path
+
+
+def rows(path: Path) -> list[dict]:
+    return _comparable([json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()])
+
+
+def numbered(path: Path) -> list[str]:
+    return sorted((p.name for p in (path / "checkpoints").iterdir() if p.name.isdigit()), key=int)
+
+
+def test_checkpoints_record_checksums_and_a_truncated_file_is_skipped_on_resume(bc, full_run, tmp_path, capsys):
+    cfg, bc_path = bc
+    full, full_path = full_run
+    out = finetune(cfg, tmp_path / "cut", init_checkpoint=bc_path, progress=False, stop_after_env_steps=700)
+    names = numbered(tmp_path / "cut")
+    assert len(names) >= 2
+    shutil.copytree(tmp_path / "cut", tmp_path / "chosen")
+    newest = tmp_path / "cut" / "checkpoints" / names[-1]
+    meta = json.loads((newest / "meta.json").read_text())
+    assert set(meta["files"]) == {f"{g}.safetensors" for g in meta["state_skeletons"]}
+    buffer = newest / "buffer.safetensors"
+    buffer.write_bytes(buffer.read_bytes()[: buffer.stat().st_size // 2])  # a half-written file
+    assert find_checkpoint(tmp_path / "cut").path.name == names[-2]
+    resumed = finetune(None, tmp_path / "cut", resume=True, progress=False)
+    err = capsys.readouterr().err
+    assert f"skipping damaged checkpoint {newest}" in err and "does not match its recorded checksum" in err
+    assert out["interrupted_at"] >= int(names[-1]) and resumed["env_steps"] == full["env_steps"]
+    # the fallback is exactly a resume from that older checkpoint: its later rows are dropped and replayed
+    finetune(None, tmp_path / "chosen", resume=True, progress=False, checkpoint=names[-2])
+    assert rows(tmp_path / "cut") == rows(tmp_path / "chosen")
+
+
+def test_resume_from_a_chosen_checkpoint(bc, full_run, tmp_path):
+    cfg, bc_path = bc
+    full, full_path = full_run
+    first = numbered(full_path)[0]
+    for copy in ("a", "b"):
+        shutil.copytree(full_path, tmp_path / copy)
+    with pytest.raises(OGPOError, match="has no checkpoint '123'.*it has"):
+        finetune(None, tmp_path / "a", resume=True, progress=False, checkpoint="123")
+    resumed = finetune(None, tmp_path / "a", resume=True, progress=False, checkpoint=first)
+    assert resumed["env_steps"] == full["env_steps"]
+    kept = [r for r in rows(full_path)][: load_checkpoint(full_path / "checkpoints" / first)[0]["metric_rows"]]
+    assert rows(tmp_path / "a")[: len(kept)] == kept  # the rows up to that checkpoint are the original's
+    finetune(None, tmp_path / "b", resume=True, progress=False, checkpoint=first)
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")  # and what follows is deterministic
+
+
+def test_full_disk_keeps_the_previous_checkpoint_and_rows(bc, tmp_path, monkeypatch):
+    cfg, bc_path = bc
+    real = checkpoint_module._write_group
+    checkpoints: list[Path] = []
+
+    def filling(path, tensors):
+        if path.parent not in checkpoints:
+            checkpoints.append(path.parent)
+        if len(checkpoints) > 1:  # the first checkpoint fits, the second fills the disk
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        real(path, tensors)
+
+    monkeypatch.setattr(checkpoint_module, "_write_group", filling)
+    with pytest.raises(OGPOError, match="No space left on device.*previous checkpoint and `latest` are intact"):
+        finetune(cfg, tmp_path / "run", init_checkpoint=bc_path, progress=False)
+    root = tmp_path / "run" / "checkpoints"
+    assert not [p for p in root.iterdir() if p.name.startswith(".tmp")]  # the partial write is gone
+    meta, _ = load_checkpoint(tmp_path / "run")
+    assert (root / "latest").read_text() == numbered(tmp_path / "run")[-1] == str(meta["loop"]["env_steps"])
+    assert len((tmp_path / "run" / "metrics.jsonl").read_text().splitlines()) >= meta["metric_rows"]
+    monkeypatch.setattr(checkpoint_module, "_write_group", real)
+    assert finetune(None, tmp_path / "run", resume=True, progress=False)["env_steps"] >= cfg.train.env_steps
+
+
+def test_sigterm_writes_a_checkpoint_and_exits_with_a_distinct_code(bc, tmp_path):
+    cfg, bc_path = bc
+    run = tmp_path / "run"
+    settings = {**RELIABLE, "train.env_steps": 100_000, "train.threads": 1}
+    flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
+    proc = subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
+                             str(run), "--algo", "ogpo+", *flags], stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (run / "checkpoints" / "latest").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    if not (run / "checkpoints" / "latest").exists():
+        proc.kill()
+        pytest.fail(f"no first checkpoint within 2 minutes: {proc.communicate()[1][-2000:]}")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75 and "stopped by SIGTERM" in err and f"--resume {run}" in err
+    meta, _ = load_checkpoint(run)
+    stopped_at = meta["loop"]["env_steps"]
+    assert not meta["loop"]["complete"] and (run / "checkpoints" / str(stopped_at)).is_dir()
+    # resuming from the stop is deterministic: two copies resumed give the same rows
+    cfg_short = json.loads((run / "config.json").read_text())
+    cfg_short["train"]["env_steps"] = stopped_at + 400
+    for copy in ("a", "b"):
+        shutil.copytree(run, tmp_path / copy)
+        (tmp_path / copy / "config.json").write_text(json.dumps(cfg_short))
+        finetune(None, tmp_path / copy, resume=True, progress=False)
+    assert rows(tmp_path / "a") == rows(tmp_path / "b")
