@@ -172,7 +172,8 @@ def cmd_demo(args) -> dict:
 
     start = time.time()
     root = Path(args.run_dir or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
-    overrides = _overrides(args)
+    # The demo runs bf16 hidden layers where the CPU has them natively (1.5x faster updates, README "Benchmarks").
+    overrides = {"train.precision": "auto", **_overrides(args)}
     cfg = build_config(args.preset, task=args.task, algo="ogpo+", overrides=overrides)
     print(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
     (root / "bc").mkdir(parents=True, exist_ok=True)

@@ -190,7 +190,7 @@ class TrainConfig:
     threads: int = 0
     """torch CPU threads (0 keeps torch's default)."""
     precision: str = "fp32"
-    """Hidden layers of policy and critic networks in fp32 or bf16 (outputs, log-probs and losses stay fp32)."""
+    """Hidden layers of policy and critic networks: fp32, bf16, or auto (bf16 where the device has native bf16)."""
     compile: str = "none"
     """Compile the policy and critic networks: none (eager), inductor (torch.compile), cudagraphs (also CUDA graphs; CUDA only)."""
 
@@ -430,7 +430,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
     "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
-    "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16"),
+    "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16", "auto"),
     "actor.advantage": ("vanilla", "conservative"),
     "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),

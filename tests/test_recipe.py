@@ -232,3 +232,13 @@ def test_success_bonus_reaches_the_replay_buffer_through_the_loop(tmp_path):
     written = torch.arange(rewards.shape[1]) < count[:, None]
     ends = success & terminated
     assert ends.any() and (rewards[ends] == 5.0).all() and (rewards[written & ~ends] == -1.0).all()
+
+
+def test_auto_precision_is_bf16_only_where_the_device_has_it_natively():
+    from ogpo.policies.base import native_bf16, resolve_precision
+
+    assert resolve_precision("auto", "cpu") == ("bf16" if native_bf16("cpu") else "fp32")
+    assert resolve_precision("fp32", "cpu") == "fp32" and resolve_precision("bf16", "cpu") == "bf16"
+    algo = tiny_algo(**{"train.precision": "auto"})
+    expected = torch.bfloat16 if native_bf16("cpu") else None
+    assert algo.policy.velocity.hidden_dtype == expected and algo.critic_target.hidden_dtype == expected

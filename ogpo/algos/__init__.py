@@ -66,7 +66,7 @@ def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu"
         raise OGPOError(f"--algo {name} does not take a {kind} policy; it accepts {', '.join(ALGORITHMS[name].policies)}")
     algo = ALGORITHMS[name].cls(policy, cfg, device)
     for module in algo.modules().values():
-        set_hidden_precision(module, cfg.train.precision)
+        set_hidden_precision(module, cfg.train.precision, algo.device)
     compile_networks(algo, cfg.train.compile)
     return algo
 

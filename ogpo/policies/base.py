@@ -175,11 +175,30 @@ class HiddenAutocast(nn.Module):
 PRECISIONS: dict[str, torch.dtype | None] = {"fp32": None, "bf16": torch.bfloat16}
 
 
-def set_hidden_precision(module: nn.Module, precision: str) -> None:
-    """Run the hidden layers of every `HiddenAutocast` network inside `module` in `precision` (fp32 or bf16)."""
+def native_bf16(device: torch.device | str) -> bool:
+    """The device multiplies bf16 natively: a CUDA GPU with bf16, or a CPU with AMX or AVX512-BF16 (elsewhere
+    bf16 is emulated and slower than fp32)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")
+    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
+
+
+def resolve_precision(precision: str, device: torch.device | str) -> str:
+    """`train.precision` as run: auto is bf16 where the device multiplies it natively, else fp32."""
+    if precision == "auto":
+        return "bf16" if native_bf16(device) else "fp32"
+    return precision
+
+
+def set_hidden_precision(module: nn.Module, precision: str, device: torch.device | str = "cpu") -> None:
+    """Run the hidden layers of every `HiddenAutocast` network inside `module` in `precision` (fp32, bf16 or
+    auto)."""
+    dtype = PRECISIONS[resolve_precision(precision, device)]
     for network in module.modules():
         if isinstance(network, HiddenAutocast):
-            network.hidden_dtype = PRECISIONS[precision]
+            network.hidden_dtype = dtype
 
 
 class ConditionalMLP(HiddenAutocast):

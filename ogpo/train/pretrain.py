@@ -43,7 +43,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
     obs = normalizer.obs(obs_raw, device)  # [N, O]
     chunks = normalizer.actions_from_env(chunks_raw, device).reshape(len(obs), -1)  # [N, H*A]
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
-    set_hidden_precision(policy, t.precision)
+    set_hidden_precision(policy, t.precision, device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=p.lr)
     clip = 0 < p.clip_threshold <= 1
     meta = {"kind": "bc", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(), "task": task_metadata(task),
