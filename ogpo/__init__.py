@@ -16,3 +16,12 @@ class Interrupted(OGPOError):
     """A run stopped on SIGTERM or SIGINT after writing a checkpoint; `ogpo` exits with `EXIT_CODE`."""
 
     EXIT_CODE = 75  # EX_TEMPFAIL: try again later (resume)
+
+
+def __getattr__(name: str):
+    # The public surface, imported on first use so `import ogpo` stays light (no torch or simulators).
+    if name in ("load_policy", "export_policy", "Policy"):
+        from ogpo import deploy
+
+        return getattr(deploy, name)
+    raise AttributeError(f"module 'ogpo' has no attribute {name!r}")

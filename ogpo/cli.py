@@ -1,4 +1,4 @@
-"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, demo, report, sweep."""
+"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, export, demo, report, sweep."""
 
 from __future__ import annotations
 
@@ -162,6 +162,15 @@ def cmd_eval(args) -> dict:
     return out
 
 
+def cmd_export(args) -> dict:
+    from ogpo.deploy import export_policy
+
+    out = export_policy(args.checkpoint, args.out)
+    summary = {"export": str(out), "files": sorted(p.name for p in out.iterdir())}
+    print(json.dumps(summary))
+    return summary
+
+
 def cmd_demo(args) -> dict:
     """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
     from ogpo.config import build_config
@@ -263,6 +272,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("export", help="a slim policy folder (model.safetensors + config.json) for ogpo.load_policy")
+    p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
+    p.add_argument("--out", required=True, help="folder to write")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("demo", help="the whole pipeline on cube-single: demos, clip-BC, OGPO+, evaluation, plot")
     p.add_argument("--task", default="cube-single")
