@@ -16,18 +16,36 @@ DEMO_SEED_OFFSET = 2
 FINAL_EVAL_SEED_OFFSET = 1000
 
 
-def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain")) -> None:
+def _named_in_argv(argv: list[str], *flags: str) -> str | None:
+    """The value given to any of `flags` in `argv` (`--flag V` or `--flag=V`)."""
+    for i, arg in enumerate(argv):
+        name, _, value = arg.partition("=")
+        if name in flags:
+            return value or (argv[i + 1] if i + 1 < len(argv) else None)
+    return None
+
+
+def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain"),
+                   argv: list[str] = ()) -> None:
     from ogpo.config import PRESETS, add_config_arguments
 
     parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
                         help="cpu: sized for a 2-core machine (default); paper: the reference defaults (needs a GPU)")
-    add_config_arguments(parser, sections)
+    parser.add_argument("--config", metavar="FILE",
+                        help="TOML of [section] tables (as `ogpo config` prints); flags given on the command line win")
+    add_config_arguments(parser, sections, _named_in_argv(argv, "--task", "--train.task"),
+                         _named_in_argv(argv, "--algo", "--train.algo"))
 
 
 def _overrides(args: argparse.Namespace) -> dict:
-    from ogpo.config import overrides_from_args
+    """Config overrides: a `--config FILE`'s, then the `--section.field` flags and shorthands on top."""
+    from ogpo.config import overrides_from_args, overrides_from_toml
 
-    out = overrides_from_args(args)
+    out = overrides_from_toml(args.config) if getattr(args, "config", None) else {}
+    preset = out.pop("preset", None)
+    if preset is not None and _named_in_argv(args.argv, "--preset") is None:  # the file's preset unless one is given
+        args.preset = preset
+    out.update(overrides_from_args(args))
     for flag in ("task", "algo", "seed", "device"):
         if getattr(args, flag, None) is not None:
             out[f"train.{flag}"] = getattr(args, flag)
@@ -93,7 +111,8 @@ def cmd_pretrain(args) -> dict:
     from ogpo.config import build_config
     from ogpo.train.pretrain import pretrain
 
-    cfg = build_config(args.preset, overrides=_overrides(args))
+    overrides = _overrides(args)  # first: a --config file may set the preset
+    cfg = build_config(args.preset, overrides=overrides)
     run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-bc-{time.strftime('%Y%m%d-%H%M%S')}")
     demos = _load_or_generate(cfg, args.demos, args.filter, run_dir)
     summary = pretrain(cfg, run_dir, demos)
@@ -162,6 +181,15 @@ def cmd_eval(args) -> dict:
     return out
 
 
+def cmd_config(args) -> str:
+    from ogpo.config import build_config, to_toml
+
+    overrides = _overrides(args)  # first: a --config file may set the preset
+    text = to_toml(build_config(args.preset, overrides=overrides))
+    print(text, end="")
+    return text
+
+
 def cmd_export(args) -> dict:
     from ogpo.deploy import export_policy
 
@@ -220,7 +248,10 @@ def cmd_sweep(args) -> list:
     return sweep_from_args(args)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
+    """The parser; `argv` only tailors the help's defaults to a given --task / --algo."""
+    from ogpo.config import ALGO_PRESETS
+
     parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("tasks", help="list registered tasks").set_defaults(func=cmd_tasks)
@@ -242,11 +273,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
-    _config_parser(p, ("policy", "pretrain", "train"))
+    _config_parser(p, ("policy", "pretrain", "train"), argv)
     p.set_defaults(func=cmd_pretrain)
 
     p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
-    p.add_argument("--algo", help="ogpo | ogpo+ | ogpo+ca (default ogpo+)")
+    p.add_argument("--algo", help=f"fine-tuning method (default ogpo+; `ogpo algos` describes them): {', '.join(ALGO_PRESETS)}")
     p.add_argument("--policy", help="BC run directory or checkpoint")
     p.add_argument("--resume", help="run directory to continue from its newest intact checkpoint")
     p.add_argument("--checkpoint", help="with --resume: continue from this checkpoint (a name under RUN/checkpoints, "
@@ -260,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device")
     from ogpo.config import METHOD_SECTIONS
 
-    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS))
+    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS), argv)
     p.set_defaults(func=cmd_finetune)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes")
@@ -273,6 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=0)
     p.set_defaults(func=cmd_eval)
 
+    p = sub.add_parser("config", help="print the fully resolved config (preset, task, algo, flags) as TOML")
+    p.add_argument("--task")
+    p.add_argument("--algo")
+    _config_parser(p, ("train", "policy", "critic", "actor", "pretrain", *METHOD_SECTIONS), argv)
+    p.set_defaults(func=cmd_config)
+
     p = sub.add_parser("export", help="a slim policy folder (model.safetensors + config.json) for ogpo.load_policy")
     p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
     p.add_argument("--out", required=True, help="folder to write")
@@ -284,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
     p.add_argument("--final-episodes", type=int, default=50)
-    _config_parser(p)
+    _config_parser(p, argv=argv)
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("report", help="success curves, 95%% bands and steps-to-threshold over seeds of finished runs")
@@ -316,7 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser(argv).parse_args(argv)
+    args.argv = argv
     try:
         args.func(args)
     except Interrupted as err:

@@ -10,6 +10,7 @@ import argparse
 import ast
 import inspect
 import json
+import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from functools import cache
 from typing import Any, get_type_hints
@@ -501,22 +502,69 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS) -> None:
-    """One `--section.field` flag per config field, help from its docstring; unset flags stay None."""
-    defaults = RunConfig()
+def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS,
+                         task: str | None = None, algo: str | None = None) -> None:
+    """One `--section.field` flag per config field, help from its docstring and the value each preset resolves
+    to for `task` and `algo` (the layering of `build_config`); unset flags stay None."""
+    resolved = {}
+    for preset in PRESETS:
+        try:
+            resolved[preset] = build_config(preset, task, algo)
+        except OGPOError:  # an unknown --task / --algo: the parser reports it; help shows the plain defaults
+            resolved[preset] = build_config(preset)
+    where = f" for task {resolved['cpu'].train.task}, algo {resolved['cpu'].train.algo}"
     for section in sections:
         group = parser.add_argument_group(f"{section} options")
-        obj = getattr(defaults, section)
-        docs = field_docs(type(obj))
-        for f in fields(obj):
+        docs = field_docs(type(getattr(resolved["cpu"], section)))
+        for f in fields(getattr(resolved["cpu"], section)):
             key = f"{section}.{f.name}"
             choices = f" {{{','.join(CHOICES[key])}}}" if key in CHOICES else ""
+            values = {preset: getattr(getattr(cfg, section), f.name) for preset, cfg in resolved.items()}
+            default = ", ".join(f"{preset}: {value}" for preset, value in values.items())
             group.add_argument(f"--{key}", dest=key, default=None, metavar=f.type.upper() if isinstance(f.type, str) else "V",
-                               help=f"{docs.get(f.name, '')}{choices} (paper default: {getattr(obj, f.name)})")
+                               help=f"{docs.get(f.name, '')}{choices} (default {default}{where})")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return {k: v for k, v in vars(args).items() if "." in k and v is not None}
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    return json.dumps(str(value))  # a TOML basic string: JSON's escapes are TOML's
+
+
+def to_toml(cfg: RunConfig) -> str:
+    """The resolved config as TOML (`ogpo config`), which `--config FILE` reads back."""
+    lines = [f"preset = {_toml_value(cfg.preset)}"]
+    for section in SECTIONS:
+        lines += ["", f"[{section}]"]
+        lines += [f"{key} = {_toml_value(value)}" for key, value in asdict(getattr(cfg, section)).items()]
+    return "\n".join(lines) + "\n"
+
+
+def overrides_from_toml(path: str) -> dict[str, Any]:
+    """`section.field` overrides from a TOML file of `[section]` tables (and an optional top-level `preset`)."""
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except OSError as err:
+        raise OGPOError(f"--config {path}: cannot read it ({err.strerror})") from err
+    except tomllib.TOMLDecodeError as err:
+        raise OGPOError(f"--config {path} is not valid TOML: {err}") from err
+    overrides: dict[str, Any] = {}
+    for key, value in data.items():
+        if key == "preset":
+            overrides["preset"] = value
+        elif key in SECTIONS and isinstance(value, dict):
+            overrides.update({f"{key}.{name}": v for name, v in value.items()})
+        else:
+            raise OGPOError(f"--config {path}: unknown top-level key {key!r}; use [section] tables of "
+                            f"{', '.join(SECTIONS)} (as `ogpo config` prints)")
+    return overrides
 
 
 def dumps(cfg: RunConfig) -> str:

@@ -256,3 +256,35 @@ def test_pretrain_refuses_zero_evaluation_episodes(tmp_path, capsys):
     assert main(["pretrain", "--task", "toy-pointmaze", "--pretrain.eval_episodes", "0", "--run-dir",
                  str(tmp_path / "cli")]) != 0
     assert "pretrain.eval_episodes is 0" in capsys.readouterr().err
+
+
+def test_help_shows_the_defaults_that_apply_for_the_given_task_and_algo():
+    import subprocess
+    import sys
+
+    def help_text(*args):
+        out = subprocess.run([sys.executable, "-m", "ogpo.cli", "finetune", *args, "--help"], capture_output=True,
+                             text=True, check=True).stdout
+        return " ".join(out.split())  # argparse wraps lines
+
+    plain = help_text()
+    assert "(default paper: 2000000, cpu: 40000 for task cube-single, algo ogpo+)" in plain
+    assert "qc, dsrl, expo, dppo, calql, wsrl" in plain  # --algo lists every method
+    lift = help_text("--task", "lift", "--algo", "dppo")
+    assert "(default paper: 5.0, cpu: 5.0 for task lift, algo dppo)" in lift  # the task's success bonus
+    assert "Critic updates per environment step. (default paper: 1.0, cpu: 1.0 for task lift, algo dppo)" in lift
+
+
+def test_config_prints_resolved_toml_that_config_reads_back(tmp_path, capsys):
+    assert main(["config", "--task", "lift", "--preset", "paper", "--train.env_steps", "500"]) == 0
+    text = capsys.readouterr().out
+    assert 'preset = "paper"' in text and "env_steps = 500" in text and "success_bonus = 5.0" in text
+    path = tmp_path / "run.toml"
+    path.write_text(text)
+    assert main(["config", "--config", str(path)]) == 0
+    assert capsys.readouterr().out == text  # the same config, preset included
+    assert main(["config", "--config", str(path), "--train.seed", "7"]) == 0
+    assert "seed = 7" in capsys.readouterr().out  # flags win over the file
+    path.write_text("[trian]\nseed = 1\n")
+    assert main(["config", "--config", str(path)]) == 2
+    assert "unknown top-level key 'trian'" in capsys.readouterr().err
