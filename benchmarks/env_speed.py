@@ -54,7 +54,7 @@ def steps_per_second(task, num_envs: int, workers: int, steps: int, repeats: int
 def finetune_time_split(task_name: str, algos: list[str], env_steps: int, bc_steps: int, threads: int,
                         compile_mode: str) -> list[dict]:
     """One short fine-tuning run per method from one brief BC start; each run's median time split after warm-up."""
-    from ogpo.cli import generate_demos
+    from ogpo.pipeline import generate_demos
     from ogpo.config import ALGO_PRESETS, build_config
     from ogpo.train.online import finetune
     from ogpo.train.pretrain import pretrain

@@ -24,4 +24,8 @@ def __getattr__(name: str):
         from ogpo import deploy
 
         return getattr(deploy, name)
+    if name in ("pretrain", "finetune", "demo", "generate_demos"):
+        from ogpo import pipeline
+
+        return getattr(pipeline, name)
     raise AttributeError(f"module 'ogpo' has no attribute {name!r}")

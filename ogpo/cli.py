@@ -10,11 +10,6 @@ from pathlib import Path
 
 from ogpo import Interrupted, OGPOError
 
-# Demonstrations, training envs (seed), evaluation (seed + 1) and the final demo evaluation use disjoint reset
-# seeds, so no evaluated episode starts from a demonstrated initial state.
-DEMO_SEED_OFFSET = 2
-FINAL_EVAL_SEED_OFFSET = 1000
-
 
 def _named_in_argv(argv: list[str], *flags: str) -> str | None:
     """The value given to any of `flags` in `argv` (`--flag V` or `--flag=V`)."""
@@ -71,25 +66,11 @@ def cmd_algos(args) -> None:
         print(f"{name:<10} [{'|'.join(info.policies)}] {info.description}")
 
 
-def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None):
-    """Roll the task's scripted expert; with `out` (a file, or a directory for the task's `demo_file`) save them
-    in the suite's own format."""
-    from ogpo.envs.registry import get_task
-
-    task = get_task(task_name)
-    if task.expert is None:
-        raise OGPOError(f"task {task_name!r} has no local scripted expert; pass a demonstration file with --demos")
-    demos = task.expert(episodes, seed)
-    if out is not None:
-        from ogpo.data import write_demos
-
-        write_demos(out / task.demo_file if out.is_dir() or not out.suffix else out, demos)
-    return demos
-
-
 def cmd_demos(args) -> None:
     start = time.time()
     from ogpo.envs.registry import get_task
+
+    from ogpo.pipeline import generate_demos
 
     out = Path(args.out or get_task(args.task).demo_file)
     demos = generate_demos(args.task, args.episodes, args.seed, out)
@@ -97,69 +78,23 @@ def cmd_demos(args) -> None:
                       "expert_success_rate": float(demos.success.mean()), "seconds": round(time.time() - start, 1)}))
 
 
-def _load_or_generate(cfg, demos_path: str | None, demo_filter: str | None, run_dir: Path):
-    from ogpo.data import read_demos
-    from ogpo.envs.registry import get_task
-
-    if demos_path:
-        return read_demos(demos_path, get_task(cfg.train.task), demo_filter)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, run_dir)
-
-
 def cmd_pretrain(args) -> dict:
-    from ogpo.config import build_config
-    from ogpo.train.pretrain import pretrain
+    from ogpo.pipeline import pretrain
 
     overrides = _overrides(args)  # first: a --config file may set the preset
-    cfg = build_config(args.preset, overrides=overrides)
-    run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-bc-{time.strftime('%Y%m%d-%H%M%S')}")
-    demos = _load_or_generate(cfg, args.demos, args.filter, run_dir)
-    summary = pretrain(cfg, run_dir, demos)
-    print(json.dumps({"run_dir": str(run_dir), **summary}))
+    summary = pretrain(run_dir=args.run_dir, demos=args.demos, demo_filter=args.filter, preset=args.preset,
+                       overrides=overrides)
+    print(json.dumps(summary))
     return summary
 
 
-def finetune_config(args, policy_path: str):
-    from ogpo.config import RunConfig, apply_overrides, build_config
-    from ogpo.train.checkpoint import load_checkpoint
-
-    meta, _ = load_checkpoint(policy_path, groups=())
-    overrides = _overrides(args)
-    overrides.setdefault("train.task", meta["task"]["name"])
-    policy_overrides = {k: overrides.pop(k) for k in list(overrides) if k.startswith("policy.")}
-    cfg = build_config(args.preset, overrides=overrides)
-    cfg.policy = RunConfig.from_dict(meta["config"]).policy  # the network must be the one the checkpoint holds
-    return apply_overrides(cfg, policy_overrides)
-
-
 def cmd_finetune(args) -> dict:
-    from ogpo.train.online import finetune
+    from ogpo.pipeline import finetune
 
-    if args.resume:
-        summary = finetune(None, args.resume, resume=True, checkpoint=args.checkpoint)  # the run's own config
-        print(json.dumps({"run_dir": args.resume, **summary}))
-        return summary
-    if args.checkpoint:
-        raise OGPOError("--checkpoint picks the checkpoint to resume from: pass it with --resume RUN_DIR")
-    if not args.policy:
-        raise OGPOError("pass --policy BC_RUN_DIR (from `ogpo pretrain`) or --resume RUN_DIR")
-    cfg = finetune_config(args, args.policy)
-    run_dir = Path(args.run_dir or f"runs/{cfg.train.task}-{cfg.train.algo}-{time.strftime('%Y%m%d-%H%M%S')}")
-    from ogpo.algos import ALGORITHMS
-
-    # Demonstrations are read when they go into the replay buffer, or when the method pretrains its critic offline
-    # on them (calql, wsrl); by default the BC run's own demonstration file.
-    offline_critic = getattr(ALGORITHMS[cfg.train.algo].cls, "offline_critic_pretraining", False)
-    demos = None
-    if cfg.train.demos_in_buffer or offline_critic:
-        from ogpo.data import read_demos
-        from ogpo.envs.registry import get_task
-
-        task = get_task(cfg.train.task)
-        demos = read_demos(args.demos or Path(args.policy) / task.demo_file, task, args.filter)
-    summary = finetune(cfg, run_dir, init_checkpoint=args.policy, demos=demos)
-    print(json.dumps({"run_dir": str(run_dir), **summary}))
+    overrides = _overrides(args)
+    summary = finetune(args.policy, args.run_dir, preset=args.preset, overrides=overrides, demos=args.demos,
+                       demo_filter=args.filter, resume=args.resume, checkpoint=args.checkpoint)
+    print(json.dumps(summary))
     return summary
 
 
@@ -201,35 +136,11 @@ def cmd_export(args) -> dict:
 
 def cmd_demo(args) -> dict:
     """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
-    from ogpo.config import build_config
-    from ogpo.envs.registry import get_task, task_from_metadata
-    from ogpo.train.evaluate import evaluate, load_acting_policy
-    from ogpo.train.online import finetune
-    from ogpo.train.pretrain import pretrain
+    from ogpo.pipeline import demo
 
-    start = time.time()
-    root = Path(args.run_dir or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
-    # The demo runs bf16 hidden layers where the CPU has them natively (1.5x faster updates, README "Benchmarks").
-    overrides = {"train.precision": "auto", **_overrides(args)}
-    cfg = build_config(args.preset, task=args.task, algo="ogpo+", overrides=overrides)
-    print(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
-    (root / "bc").mkdir(parents=True, exist_ok=True)
-    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc")
-    print(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
-    print(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
-    bc = pretrain(cfg, root / "bc", demos)
-    print(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
-    print(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
-    ft = finetune(cfg, root / "ogpo+", init_checkpoint=root / "bc")
-    print(f"[4/4] final evaluation ({args.final_episodes} episodes)")
-    policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
-    task = task_from_metadata(meta["task"])
-    final = evaluate(task, policy, normalizer, args.final_episodes, cfg.train.eval_envs, cfg.train.seed + FINAL_EVAL_SEED_OFFSET,
-                     cfg.train.eval_mode, cfg.train.device)
-    summary = {"task": task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
-               "final_success": final["eval/success_rate"], "final_episodes": final["eval/episodes"],
-               "env_steps": ft["env_steps"], "wall_time_s": round(time.time() - start, 1), "run_dir": str(root),
-               "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
+    overrides = _overrides(args)
+    summary = demo(overrides.pop("train.task", args.task), args.run_dir, preset=args.preset, overrides=overrides,
+                   final_episodes=args.final_episodes)
     print(json.dumps(summary, indent=2))
     return summary
 

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ogpo import OGPOError
 from ogpo.algos import ALGORITHMS
-from ogpo.cli import DEMO_SEED_OFFSET, generate_demos
+from ogpo.pipeline import DEMO_SEED_OFFSET, generate_demos
 from ogpo.config import RunConfig, apply_overrides, build_config
 from ogpo.data import read_demos
 from ogpo.data.demoset import DemoSet

@@ -84,3 +84,17 @@ def test_bad_inputs_name_the_problem(runs, tmp_path):
     policy = ogpo.load_policy(runs / "ft")
     with pytest.raises(OGPOError, match=r"observations must be \[4\] or \[B, 4\]"):
         policy.act(np.zeros(5))
+
+
+def test_training_entry_points_as_functions(tmp_path):
+    """ogpo.pretrain / ogpo.finetune return what `ogpo pretrain` / `ogpo finetune` print, run_dir included."""
+    small = POINTMAZE_SMALL
+    bc = ogpo.pretrain("toy-pointmaze", tmp_path / "bc", overrides={**small, "pretrain.num_demos": 10}, progress=False)
+    assert bc["run_dir"] == str(tmp_path / "bc") and bc["bc_steps"] > 0 and (tmp_path / "bc" / "demos.npz").exists()
+    ft = ogpo.finetune(tmp_path / "bc", tmp_path / "ft", algo="ogpo+", overrides={**small, "train.env_steps": 400},
+                       progress=False)
+    assert ft["run_dir"] == str(tmp_path / "ft") and ft["env_steps"] >= 400 and 0 <= ft["final_success"] <= 1
+    again = ogpo.finetune(resume=tmp_path / "ft", progress=False)  # a finished run: nothing left to do
+    assert again["env_steps"] == ft["env_steps"]
+    with pytest.raises(OGPOError, match="pass --policy BC_RUN_DIR"):
+        ogpo.finetune()

@@ -1,0 +1,152 @@
+"""The pipeline as plain functions: demonstrations -> clip-BC -> online fine-tuning -> evaluation. The command
+line (`cli.py`) and sweeps (`sweep.py`) call these; so can users:
+
+    import ogpo
+    bc = ogpo.pretrain("cube-single", run_dir="runs/bc")                 # scripted demos, clip-BC
+    ft = ogpo.finetune("runs/bc", run_dir="runs/ft", algo="ogpo+",
+                       overrides={"train.env_steps": 20_000})
+    policy = ogpo.load_policy("runs/ft")
+
+Each returns the summary the matching command prints (with `run_dir`). `overrides` are `section.field` keys,
+applied last (as `--section.field` flags are).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+from ogpo import OGPOError
+from ogpo.config import RunConfig, apply_overrides, build_config
+from ogpo.data.demoset import DemoSet
+
+# Demonstrations, training envs (seed), evaluation (seed + 1) and the final demo evaluation use disjoint reset
+# seeds, so no evaluated episode starts from a demonstrated initial state.
+DEMO_SEED_OFFSET = 2
+FINAL_EVAL_SEED_OFFSET = 1000
+
+
+def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None) -> DemoSet:
+    """Roll the task's scripted expert; with `out` (a file, or a directory for the task's `demo_file`) save them
+    in the suite's own format."""
+    from ogpo.envs.registry import get_task
+
+    task = get_task(task_name)
+    if task.expert is None:
+        raise OGPOError(f"task {task_name!r} has no local scripted expert; pass a demonstration file with --demos")
+    demos = task.expert(episodes, seed)
+    if out is not None:
+        from ogpo.data import write_demos
+
+        write_demos(out / task.demo_file if out.is_dir() or not out.suffix else out, demos)
+    return demos
+
+
+def load_or_generate_demos(cfg: RunConfig, demos: str | Path | None, demo_filter: str | None,
+                           run_dir: Path) -> DemoSet:
+    """The demonstrations at `demos`, or (None) the task's scripted expert's, written into `run_dir`."""
+    from ogpo.data import read_demos
+    from ogpo.envs.registry import get_task
+
+    if demos:
+        return read_demos(demos, get_task(cfg.train.task), demo_filter)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, run_dir)
+
+
+def _run_dir(run_dir: str | Path | None, default: str) -> Path:
+    return Path(run_dir or f"runs/{default}-{time.strftime('%Y%m%d-%H%M%S')}")
+
+
+def pretrain(task: str | None = None, run_dir: str | Path | None = None, *, demos: str | Path | DemoSet | None = None,
+             demo_filter: str | None = None, preset: str = "cpu", overrides: dict[str, Any] | None = None,
+             progress: bool = True) -> dict:
+    """Clip-BC on `demos` (a file, a folder, a data-set root, a DemoSet, or None for the scripted expert)."""
+    from ogpo.train.pretrain import pretrain as train_bc
+
+    cfg = build_config(preset, task=task, overrides=overrides)
+    path = _run_dir(run_dir, f"{cfg.train.task}-bc")
+    demoset = demos if isinstance(demos, DemoSet) else load_or_generate_demos(cfg, demos, demo_filter, path)
+    return {"run_dir": str(path), **train_bc(cfg, path, demoset, progress=progress)}
+
+
+def finetune_config(policy: str | Path, preset: str = "cpu", algo: str | None = None,
+                    overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The fine-tuning config from BC checkpoint `policy`: its task and network, the preset, `algo`, overrides."""
+    from ogpo.train.checkpoint import load_checkpoint
+
+    meta, _ = load_checkpoint(policy, groups=())
+    overrides = dict(overrides or {})
+    overrides.setdefault("train.task", meta["task"]["name"])
+    policy_overrides = {k: overrides.pop(k) for k in list(overrides) if k.startswith("policy.")}
+    cfg = build_config(preset, algo=algo, overrides=overrides)
+    cfg.policy = RunConfig.from_dict(meta["config"]).policy  # the network must be the one the checkpoint holds
+    return apply_overrides(cfg, policy_overrides)
+
+
+def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None, *, algo: str | None = None,
+             preset: str = "cpu", overrides: dict[str, Any] | None = None, demos: str | Path | None = None,
+             demo_filter: str | None = None, resume: str | Path | None = None, checkpoint: str | None = None,
+             progress: bool = True) -> dict:
+    """Fine-tune BC checkpoint `policy` online, or `resume` a run (from `checkpoint`, default its newest intact
+    one, under the run's own config)."""
+    from ogpo.algos import ALGORITHMS
+    from ogpo.train.online import finetune as train_online
+
+    if resume:
+        return {"run_dir": str(resume), **train_online(None, resume, resume=True, checkpoint=checkpoint,
+                                                       progress=progress)}
+    if checkpoint:
+        raise OGPOError("--checkpoint picks the checkpoint to resume from: pass it with --resume RUN_DIR")
+    if not policy:
+        raise OGPOError("pass --policy BC_RUN_DIR (from `ogpo pretrain`) or --resume RUN_DIR")
+    cfg = finetune_config(policy, preset, algo, overrides)
+    path = _run_dir(run_dir, f"{cfg.train.task}-{cfg.train.algo}")
+    # Demonstrations are read when they go into the replay buffer, or when the method pretrains its critic offline
+    # on them (calql, wsrl); by default the BC run's own demonstration file.
+    offline_critic = getattr(ALGORITHMS[cfg.train.algo].cls, "offline_critic_pretraining", False)
+    demoset = None
+    if cfg.train.demos_in_buffer or offline_critic:
+        from ogpo.data import read_demos
+        from ogpo.envs.registry import get_task
+
+        task = get_task(cfg.train.task)
+        demoset = read_demos(demos or Path(policy) / task.demo_file, task, demo_filter)
+    return {"run_dir": str(path), **train_online(cfg, path, init_checkpoint=policy, demos=demoset, progress=progress)}
+
+
+def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset: str = "cpu",
+         overrides: dict[str, Any] | None = None, final_episodes: int = 50, log=print) -> dict:
+    """demos -> clip-BC -> OGPO+ fine-tuning -> a final evaluation on fresh episodes -> plot -> summary; `log`
+    receives one line per stage. bf16 hidden layers where the CPU has them natively (README "Benchmarks")."""
+    from ogpo.envs.registry import get_task, task_from_metadata
+    from ogpo.train.evaluate import evaluate, load_acting_policy
+    from ogpo.train.online import finetune as train_online
+    from ogpo.train.pretrain import pretrain as train_bc
+
+    start = time.time()
+    root = _run_dir(run_dir, "demo")
+    cfg = build_config(preset, task=task, algo="ogpo+", overrides={"train.precision": "auto", **(overrides or {})})
+    log(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
+    (root / "bc").mkdir(parents=True, exist_ok=True)
+    demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc")
+    log(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
+    log(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
+    bc = train_bc(cfg, root / "bc", demos)
+    log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
+    log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
+    ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
+    log(f"[4/4] final evaluation ({final_episodes} episodes)")
+    policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
+    env_task = task_from_metadata(meta["task"])
+    final = evaluate(env_task, policy, normalizer, final_episodes, cfg.train.eval_envs,
+                     cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.eval_mode, cfg.train.device)
+    return {"task": env_task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
+            "final_success": final["eval/success_rate"], "final_episodes": final["eval/episodes"],
+            "env_steps": ft["env_steps"], "wall_time_s": round(time.time() - start, 1), "run_dir": str(root),
+            "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
+
+
+__all__ = ["DEMO_SEED_OFFSET", "FINAL_EVAL_SEED_OFFSET", "demo", "finetune", "finetune_config", "generate_demos",
+           "load_or_generate_demos", "pretrain"]
