@@ -32,6 +32,8 @@ class PolicyConfig:
     """Hidden layers of the policy MLP."""
     time_embed_dim: int = 32
     """Size of the sinusoidal time embedding."""
+    network: str = ""
+    """Your velocity/epsilon network: package.module:factory(obs_dim, chunk_dim, cfg), net(x, t, obs); empty: ogpo's MLP."""
     sigma: float = 0.05
     """Tapered SDE noise level: per-step std is sigma*sqrt(1-t_k)."""
     clip_intermediate: bool = True

@@ -8,6 +8,7 @@ success). The episode limit is enforced by `VecEnv`, so wrappers need not trunca
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -36,8 +37,9 @@ class Task:
     """`expert(num_episodes, seed)` rolls a local scripted expert and returns its demonstrations."""
     demo_file: str = "demos.npz"
     """File name local expert demonstrations are written to; its suffix picks the format (`write_demos`)."""
-    action_low: float = -1.0
-    action_high: float = 1.0
+    action_low: float | tuple[float, ...] = -1.0
+    action_high: float | tuple[float, ...] = 1.0
+    """Action bounds in env units: one value for every dimension, or one per dimension."""
     datasets: tuple[str, ...] = ()
     """Public data sets this task trains on, as paths relative to a data-set root (first = default), e.g.
     `D4RL/kitchen/complete-v2` (Minari) or `lift/ph/low_dim_v15.hdf5` (robomimic); `--demos ROOT` looks there."""
@@ -76,10 +78,94 @@ def _load_suites() -> None:
 
 
 def get_task(name: str) -> Task:
+    """A registered task, or a task spec: `gym:<id>` (any registered gymnasium env with flat Box spaces;
+    `gym:package.module:Env-v0` imports the package first, as gymnasium.make does) or `package.module:factory` (a
+    function returning a `Task`). A spec resolves the same way wherever it is read again (checkpoints, sweeps'
+    workers), because the resolved task keeps the spec as its name."""
     _load_suites()
+    if name not in _REGISTRY and ":" in name:
+        _REGISTRY[name] = _task_from_spec(name)
     if name not in _REGISTRY:
-        raise OGPOError(f"unknown task {name!r}; registered tasks: {', '.join(sorted(_REGISTRY))} (see `ogpo tasks`)")
+        raise OGPOError(f"unknown task {name!r}; registered tasks: {', '.join(sorted(_REGISTRY))} (see `ogpo tasks`), "
+                        f"or a spec: gym:<gymnasium id> or package.module:factory")
     return _REGISTRY[name]
+
+
+SUCCESS_KEYS = ("success", "is_success")
+"""info keys a gymnasium env may report success under (`gym:` tasks)."""
+
+
+class GymTaskEnv:
+    """A gymnasium env in the task convention: float32 observations, `info["success"]` a bool read from the
+    first of SUCCESS_KEYS the env reports (an error naming them when it reports neither)."""
+
+    def __init__(self, env_id: str):
+        import gymnasium
+
+        self.env = gymnasium.make(env_id)
+        self.env_id = env_id
+        self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return np.asarray(obs, np.float32), {**info, "success": False}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        key = next((k for k in SUCCESS_KEYS if k in info), None)
+        if key is None:
+            raise OGPOError(f"gymnasium env {self.env_id!r} reports no success signal: its step info has "
+                            f"{', '.join(sorted(info)) or 'no keys'}, none of {', '.join(SUCCESS_KEYS)}; return "
+                            f"info['success'] from the env (or a wrapper), or register a Task with "
+                            f"package.module:factory")
+        return np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated), {**info, "success": bool(info[key])}
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _gym_task(spec: str) -> Task:
+    import gymnasium
+
+    env_id = spec.removeprefix("gym:")
+    try:
+        env = gymnasium.make(env_id)
+    except (gymnasium.error.Error, ModuleNotFoundError, ImportError) as err:
+        raise OGPOError(f"task {spec!r}: gymnasium cannot make {env_id!r} ({err}); register the env, or name its "
+                        f"module as gym:package.module:{env_id.split(':')[-1]}") from err
+    try:
+        spaces = {"observation": env.observation_space, "action": env.action_space}
+        for what, space in spaces.items():
+            if not isinstance(space, gymnasium.spaces.Box) or len(space.shape) != 1:
+                raise OGPOError(f"task {spec!r}: the {what} space is {space}, not a flat Box; ogpo's GCPs take flat "
+                                f"vectors (wrap it with gymnasium.wrappers.FlattenObservation, or write a Task)")
+        low, high = env.action_space.low, env.action_space.high
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise OGPOError(f"task {spec!r}: the action space must be bounded (it is {env.action_space})")
+        limit = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else 1000
+    finally:
+        env.close()
+    return Task(name=spec, suite="gymnasium", obs_dim=int(env.observation_space.shape[0]),
+                act_dim=int(env.action_space.shape[0]), max_episode_steps=int(limit),
+                make_env=lambda: GymTaskEnv(env_id), reward="the env's own reward",
+                demo_source="your demonstrations (--demos FILE in any supported format)",
+                action_low=tuple(float(v) for v in low), action_high=tuple(float(v) for v in high))
+
+
+def _task_from_spec(spec: str) -> Task:
+    if spec.startswith("gym:"):
+        return _gym_task(spec)
+    module_name, _, factory_name = spec.rpartition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), factory_name)
+    except (ImportError, AttributeError) as err:
+        raise OGPOError(f"task {spec!r}: cannot import {factory_name!r} from module {module_name!r} ({err}); the "
+                        f"module must be importable (on PYTHONPATH) and define a function returning a Task") from err
+    task = factory()
+    if not isinstance(task, Task):
+        raise OGPOError(f"task {spec!r}: {module_name}.{factory_name}() returned {type(task).__name__}, not an "
+                        f"ogpo.envs.registry.Task")
+    return replace(task, name=spec)
 
 
 def task_from_metadata(meta: dict) -> Task:

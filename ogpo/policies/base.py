@@ -7,12 +7,15 @@ only ever touches `sample`, `sample_chain`, `chain_log_prob` and `bc_loss`.
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
+from ogpo import OGPOError
 
 
 @dataclass
@@ -224,3 +227,35 @@ class ConditionalMLP(HiddenAutocast):
             hidden += cond  # in place on the one full-size tensor; safe, as linear's backward does not need its output
             hidden = self.trunk[:-1](hidden)
         return self.trunk[-1](hidden.float())
+
+
+class UserNetwork(nn.Module):
+    """A network the user wrote, called as `net(x [N, D], t [N], obs [N, O]) -> [N, D]`; this wrapper broadcasts
+    the chain's time and observation to every latent and flattens, as `ConditionalMLP`'s callers expect."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: Tensor, t: Tensor, obs: Tensor) -> Tensor:
+        lead = x.shape[:-1]
+        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(lead)
+        obs = obs.expand(*lead, obs.shape[-1])
+        out = self.net(x.reshape(-1, x.shape[-1]), t.reshape(-1), obs.reshape(-1, obs.shape[-1]))
+        return out.view(*lead, -1)
+
+
+def build_network(obs_dim: int, chunk_dim: int, cfg) -> nn.Module:
+    """The velocity (flow) or epsilon (diffusion) network: `policy.network`'s factory, or ogpo's ConditionalMLP."""
+    if not cfg.network:
+        return ConditionalMLP(chunk_dim, obs_dim, cfg.time_embed_dim, cfg.hidden_dim, cfg.num_layers, chunk_dim)
+    module_name, _, factory_name = cfg.network.rpartition(":")
+    try:
+        factory = getattr(importlib.import_module(module_name), factory_name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise OGPOError(f"policy.network {cfg.network!r}: cannot import {factory_name!r} from {module_name!r} ({err}); "
+                        f"give package.module:factory, importable on PYTHONPATH") from err
+    net = factory(obs_dim, chunk_dim, cfg)
+    if not isinstance(net, nn.Module):
+        raise OGPOError(f"policy.network {cfg.network!r} returned {type(net).__name__}, not a torch.nn.Module")
+    return UserNetwork(net)

@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ogpo.config import PolicyConfig
-from ogpo.policies.base import ConditionalMLP, GaussianChainPolicy
+from ogpo.policies.base import GaussianChainPolicy, build_network
 
 COSINE_S = 0.008
 MAX_BETA = 0.999
@@ -60,8 +60,7 @@ class DiffusionPolicy(GaussianChainPolicy):
         super().__init__()
         self.obs_dim, self.act_dim, self.horizon, self.num_steps = obs_dim, act_dim, cfg.horizon, cfg.denoising_steps
         self.cfg = cfg
-        self.epsilon = ConditionalMLP(self.chunk_dim, obs_dim, cfg.time_embed_dim, cfg.hidden_dim, cfg.num_layers,
-                                      self.chunk_dim)
+        self.epsilon = build_network(obs_dim, self.chunk_dim, cfg)
         K = self.num_steps
         betas, abar = cosine_alphas_cumprod(K)
         # Schedule by diffusion time t = 0..K.

@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ogpo.config import PolicyConfig
-from ogpo.policies.base import ConditionalMLP, GaussianChainPolicy
+from ogpo.policies.base import GaussianChainPolicy, build_network
 
 
 class FlowPolicy(GaussianChainPolicy):
@@ -32,8 +32,7 @@ class FlowPolicy(GaussianChainPolicy):
         super().__init__()
         self.obs_dim, self.act_dim, self.horizon, self.num_steps = obs_dim, act_dim, cfg.horizon, cfg.denoising_steps
         self.cfg = cfg
-        self.velocity = ConditionalMLP(self.chunk_dim, obs_dim, cfg.time_embed_dim, cfg.hidden_dim, cfg.num_layers,
-                                       self.chunk_dim)
+        self.velocity = build_network(obs_dim, self.chunk_dim, cfg)
         times = torch.arange(self.num_steps, dtype=torch.float32) / self.num_steps  # t_k, [K]
         step_std = cfg.sigma * torch.sqrt(1.0 - times)  # s_k, [K]
         self.register_buffer("times", times, persistent=False)
