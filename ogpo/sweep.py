@@ -235,9 +235,12 @@ class Job:
     spec: RunSpec
     path: Path
     action: str
-    """skip (finished), resume (from a checkpoint), restart (died before its first checkpoint) or start."""
+    """skip (finished), resume (from a checkpoint), restart (died before its first checkpoint), start, held (failed
+    before, not rerun without --retry-failed) or wait (not failed, left alone by --retry-failed)."""
     checkpoint_steps: int | None = None
     """Env steps of the latest checkpoint."""
+    error: str | None = None
+    """The error of its last try, where the sweep's state file records it as failed."""
 
 
 @dataclass
@@ -269,9 +272,42 @@ def plan_bc(task: str, grid: Grid, out: Path) -> BCStart:
     return BCStart(task, path, "rebuild" if path.exists() else "build")
 
 
-def plan_job(spec: RunSpec, out: Path) -> Job:
-    """What a run directory needs: its latest checkpoint's metadata says whether the loop completed."""
+STATE_FILE = "sweep_state.json"
+"""SWEEP_DIR/sweep_state.json: {"runs": {run dir relative to SWEEP_DIR: {"status", "error", "updated"}}}, written
+by the sweep as each run ends."""
+
+
+def read_state(out: Path) -> dict:
+    path = out / STATE_FILE
+    if not path.exists():
+        return {"runs": {}}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise OGPOError(f"{path} is not valid JSON ({err}); delete it to forget which runs failed") from err
+
+
+def record_outcome(out: Path, outcome: "Outcome") -> None:
+    """Write a run's end (finished or failed, with the error) into the sweep's state file."""
+    if outcome.status not in ("finished", "skipped", "failed") or outcome.job.action == "held":
+        return
+    state = read_state(out)
+    state["runs"][str(outcome.job.path.relative_to(out))] = {
+        "status": "failed" if outcome.status == "failed" else "finished", "error": outcome.message,
+        "updated": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    write_json_atomic(out / STATE_FILE, state)
+
+
+def plan_job(spec: RunSpec, out: Path, state: dict | None = None, retry_failed: bool = False) -> Job:
+    """What a run directory needs: its latest checkpoint's metadata says whether the loop completed, the sweep's
+    state file whether its last try failed (rerun only with `retry_failed`, which leaves the others alone)."""
     path = spec.path(out)
+    record = (state or {"runs": {}})["runs"].get(str(path.relative_to(out)), {})
+    failed = record.get("status") == "failed"
+    if failed and not retry_failed:
+        return Job(spec, path, "held", error=record.get("error"))
+    if retry_failed and not failed:
+        return Job(spec, path, "wait")
     if (path / "sweep.json").exists():
         stored = json.loads((path / "sweep.json").read_text())["overrides"]
         if stored != spec.overrides:
@@ -283,7 +319,7 @@ def plan_job(spec: RunSpec, out: Path) -> Job:
     return Job(spec, path, "restart" if (path / "config.json").exists() else "start")
 
 
-def make_plan(grid: Grid, out: Path) -> Plan:
+def make_plan(grid: Grid, out: Path, retry_failed: bool = False) -> Plan:
     """Check every task, method, variant and override of the grid before anything starts; OGPOError if one is wrong."""
     for key, values in (("tasks", grid.tasks), ("algos", grid.algos), ("seeds", grid.seeds)):
         if not values:
@@ -324,7 +360,8 @@ def make_plan(grid: Grid, out: Path) -> Plan:
         except OGPOError as err:
             raise OGPOError(f"{spec.describe()}: {err}") from err
         spec.overrides = typed(cfg, spec.overrides)
-    return Plan(grid.preset, list(starts.values()), [plan_job(spec, out) for spec in specs])
+    state = read_state(out)
+    return Plan(grid.preset, list(starts.values()), [plan_job(spec, out, state, retry_failed) for spec in specs])
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -398,6 +435,15 @@ def execute(job: Job, bc: BCResult, preset: str, extra: dict, progress: bool = F
                    seconds=time.time() - start)
 
 
+def not_run(job: Job) -> Outcome:
+    """A run the sweep leaves alone: skip (finished), held (failed before) or wait (--retry-failed)."""
+    if job.action == "held":
+        return Outcome(job, "failed", f"failed before: {job.error}; rerun it with --retry-failed")
+    if job.action == "wait":
+        return Outcome(job, "pending", "not failed: --retry-failed reruns failed runs only")
+    return skipped(job)
+
+
 def skipped(job: Job) -> Outcome:
     """A finished run: env steps of its final checkpoint, success of its last evaluation in metrics.jsonl."""
     with (job.path / "metrics.jsonl").open() as f:
@@ -420,8 +466,8 @@ def start_line(job: Job) -> str:
 
 def outcome_line(outcome: Outcome) -> str:
     where = outcome.job.spec.describe()
-    if outcome.status == "failed":
-        return f"{where}: failed ({outcome.message})"
+    if outcome.status in ("failed", "pending"):
+        return f"{where}: {outcome.status} ({outcome.message})"
     detail = f"final success {outcome.final_success:.3f} at {outcome.env_steps} env steps"
     if outcome.status == "skipped":
         return f"{where}: skipped (finished earlier: {detail})"
@@ -440,7 +486,8 @@ def plan_lines(plan: Plan) -> list[str]:
     bc_words = {"use": "use the given BC run", "reuse": "reuse (finished)", "build": "build (demos, clip-BC)",
                 "rebuild": "rebuild (the last attempt did not finish)"}
     run_words = {"skip": "skip (finished)", "resume": "resume from env step {}", "start": "start",
-                 "restart": "start again (died before its first checkpoint)"}
+                 "restart": "start again (died before its first checkpoint)",
+                 "held": "leave failed (pass --retry-failed to rerun it)", "wait": "leave alone (not failed)"}
     lines = [f"{s.task} bc: {bc_words[s.action]} -> {s.path}" for s in plan.starts]
     lines += [f"{j.spec.describe()}: {run_words[j.action].format(j.checkpoint_steps)} -> {j.path}" for j in plan.jobs]
     return lines
@@ -469,7 +516,10 @@ def import_ray():
     return ray
 
 
-def run_local(plan: Plan, grid: Grid) -> list[Outcome]:
+NOT_RUN = ("skip", "held", "wait")
+
+
+def run_local(plan: Plan, grid: Grid, out: Path) -> list[Outcome]:
     """One BC start and run after another in this process, each with its own progress bar."""
     results = {}
     for start in plan.starts:
@@ -480,16 +530,17 @@ def run_local(plan: Plan, grid: Grid) -> list[Outcome]:
             tqdm.write(bc_line(results[start.task]))
     outcomes = []
     for job in plan.jobs:
-        if job.action == "skip":
-            outcomes.append(skipped(job))
+        if job.action in NOT_RUN:
+            outcomes.append(not_run(job))
         else:
             tqdm.write(start_line(job))
             outcomes.append(execute(job, results[job.spec.task], plan.preset, {}, progress=True))
+            record_outcome(out, outcomes[-1])
         tqdm.write(outcome_line(outcomes[-1]))
     return outcomes
 
 
-def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None) -> list[Outcome]:
+def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out: Path) -> list[Outcome]:
     """BC starts and runs as Ray tasks of `cpus_per_run` CPUs, runs depending on their task's BC start."""
     ray = import_ray()
     own = not ray.is_initialized()  # else use the Ray this process already started
@@ -511,8 +562,8 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None) -> l
                 pending[results[start.task]] = start
         outcomes = {}
         for job in plan.jobs:
-            if job.action == "skip":
-                outcomes[job.path] = skipped(job)
+            if job.action in NOT_RUN:
+                outcomes[job.path] = not_run(job)
                 tqdm.write(outcome_line(outcomes[job.path]))
                 continue
             tqdm.write(start_line(job))
@@ -533,6 +584,7 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None) -> l
                     tqdm.write(bc_line(result))
                     continue
                 outcomes[item.path] = result
+                record_outcome(out, result)
                 tqdm.write(outcome_line(result))
                 bar.update()
     finally:
@@ -542,13 +594,13 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None) -> l
 
 
 def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = None, cpus_per_run: int = 1,
-              dry_run: bool = False) -> list[Outcome]:
+              dry_run: bool = False, retry_failed: bool = False) -> list[Outcome]:
     """Validate the grid, then skip, resume or start each run; prints one line per run and a summary table."""
     if cpus_per_run < 1:
         raise OGPOError(f"--cpus-per-run must be at least 1, got {cpus_per_run}")
     if local and address:
         raise OGPOError("--address names a Ray cluster; drop it or --local")
-    plan = make_plan(grid, out)
+    plan = make_plan(grid, out, retry_failed)
     address = None if local else address or os.environ.get("RAY_ADDRESS")  # `ray job submit` sets RAY_ADDRESS
     where = "in this process" if local else f"on Ray ({address or 'local'}, {cpus_per_run} CPU(s) per run)"
     labels = len(dict.fromkeys(j.spec.label for j in plan.jobs))
@@ -557,9 +609,9 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
     if dry_run:
         print("\n".join(plan_lines(plan)))
         return []
-    outcomes = run_local(plan, grid) if local else run_ray(plan, grid, cpus_per_run, address)
+    outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out)
     print(summary_table(outcomes))
-    counts = {status: sum(o.status == status for o in outcomes) for status in ("finished", "skipped", "failed")}
+    counts = {status: sum(o.status == status for o in outcomes) for status in ("finished", "skipped", "failed", "pending")}
     print(", ".join(f"{n} {status}" for status, n in counts.items()))
     return outcomes
 
@@ -567,9 +619,11 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
 def sweep_from_args(args: argparse.Namespace) -> list[Outcome]:
     """`ogpo sweep`: OGPOError (exit code 2) if any run failed."""
     grid = grid_from_args(args)
-    outcomes = run_sweep(grid, Path(args.out), args.local, args.address, args.cpus_per_run, args.dry_run)
+    outcomes = run_sweep(grid, Path(args.out), args.local, args.address, args.cpus_per_run, args.dry_run,
+                         args.retry_failed)
     failed = [o for o in outcomes if o.status == "failed"]
     if failed:
-        raise OGPOError(f"{len(failed)} of {len(outcomes)} runs failed (see above); run the same command again to "
-                        "resume or retry them")
+        raise OGPOError(f"{len(failed)} of {len(outcomes)} runs failed (see above; errors in "
+                        f"{Path(args.out) / STATE_FILE}); the same command resumes the others, and with "
+                        "--retry-failed reruns the failed ones")
     return outcomes

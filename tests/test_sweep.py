@@ -76,7 +76,7 @@ def test_local_grid_writes_one_run_dir_per_cell_from_one_shared_bc(local_sweep):
     _, out, text = local_sweep
     task = out / "toy-bimodal"
     assert {str(p.parent.relative_to(task)) for p in task.rglob("sweep.json")} == RUNS
-    assert [p.name for p in out.iterdir()] == ["toy-bimodal"] and text.count("bc: building") == 1
+    assert sorted(p.name for p in out.iterdir()) == ["sweep_state.json", "toy-bimodal"] and text.count("bc: building") == 1
     assert bc_finished(task / "bc") and (task / "bc" / "demos.npz").exists()
     record = json.loads((task / "ogpo+" / "bon" / "seed1" / "sweep.json").read_text())
     assert {k: record[k] for k in ("task", "method", "variant", "seed", "label")} == {
@@ -92,7 +92,7 @@ def test_local_grid_writes_one_run_dir_per_cell_from_one_shared_bc(local_sweep):
     for seed in (0, 1):  # one BC start: both OGPO+ labels evaluate the same policy at env step 0
         assert rows(task / f"ogpo+/seed{seed}")[0] == rows(task / f"ogpo+/bon/seed{seed}")[0]
     assert run_lines(text) == {run: ["started", "finished"] for run in RUNS}
-    assert "6 finished, 0 skipped, 0 failed" in text
+    assert "6 finished, 0 skipped, 0 failed, 0 pending" in text
 
 
 def test_rerun_skips_every_finished_run(local_sweep, capsys):
@@ -169,6 +169,23 @@ def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatc
     assert "failed (RuntimeError: boom (traceback in" in out and "1 finished, 0 skipped, 1 failed" in out
     assert "1 of 2 runs failed" in err and not (tmp_path / "out" / "toy-bimodal" / "bc").exists()
     assert "raise RuntimeError" in (tmp_path / "out/toy-bimodal/ogpo+/seed0/sweep_error.txt").read_text()
+    state = json.loads((tmp_path / "out" / "sweep_state.json").read_text())["runs"]
+    assert state["toy-bimodal/ogpo+/seed0"]["status"] == "failed" and "boom" in state["toy-bimodal/ogpo+/seed0"]["error"]
+    assert state["toy-bimodal/ogpo+/seed1"]["status"] == "finished"
+    # A plain rerun leaves the failed run failed (and says how to rerun it); --retry-failed reruns only it.
+    monkeypatch.setattr(sweep, "finetune", real)
+    more = [*args[:args.index("--seeds") + 1], "0", "1", "2", *args[args.index("--seeds") + 3:]]
+    assert main(more) == 2
+    out, err = capsys.readouterr()
+    assert run_lines(out) == {"ogpo+/seed0": ["failed"], "ogpo+/seed1": ["skipped"], "ogpo+/seed2": ["started", "finished"]}
+    assert "rerun it with --retry-failed" in out and "with --retry-failed reruns the failed ones" in err
+    assert main([*more, "--retry-failed", "--dry-run"]) == 0
+    assert "seed2: leave alone (not failed)" in capsys.readouterr().out
+    assert main([*more, "--retry-failed"]) == 0
+    out, _ = capsys.readouterr()
+    assert run_lines(out) == {"ogpo+/seed0": ["started", "finished"], "ogpo+/seed1": ["pending"],
+                              "ogpo+/seed2": ["pending"]}
+    assert json.loads((tmp_path / "out" / "sweep_state.json").read_text())["runs"]["toy-bimodal/ogpo+/seed0"]["status"] == "finished"
 
 
 @pytest.mark.parametrize("flags, grid, message", [
