@@ -13,6 +13,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ogpo import OGPOError
@@ -139,3 +140,99 @@ def test_sigterm_writes_a_checkpoint_and_exits_with_a_distinct_code(bc, tmp_path
         (tmp_path / copy / "config.json").write_text(json.dumps(cfg_short))
         finetune(None, tmp_path / copy, resume=True, progress=False)
     assert rows(tmp_path / "a") == rows(tmp_path / "b")
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Bad demonstrations: each a clear error naming the file, the episode and the fix
+
+
+def demos(**changes):
+    from ogpo.data.demoset import DemoSet
+
+    rng = np.random.default_rng(0)
+    arrays = {"observations": rng.normal(size=(9, 3)), "actions": rng.uniform(-1, 1, size=(9, 2)),
+              "rewards": -np.ones(9), "episode_ends": np.array([3, 6, 9]), "success": np.array([True, False, True])}
+    for name, (index, value) in changes.items():
+        arrays[name] = arrays[name].copy()
+        arrays[name][index] = value
+    return DemoSet(**arrays, source="/data/my_demos.hdf5")
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"observations": ((4, 1), np.nan)}, r"my_demos.hdf5: observations contain NaN or inf in episode\(s\) \[1\] "
+                                         r"\(first at step 4\); drop those episodes"),
+    ({"actions": ((8, 0), np.inf)}, r"actions contain NaN or inf in episode\(s\) \[2\]"),
+    ({"episode_ends": (1, 3)}, r"my_demos.hdf5: episode ends .* \(episodes \[1\] have no steps\); drop empty episodes"),
+])
+def test_bad_demonstrations_name_file_episode_and_fix(changes, message):
+    with pytest.raises(OGPOError, match=message):
+        demos(**changes)
+
+
+def test_mismatched_lengths_and_out_of_bounds_actions(tmp_path):
+    from ogpo.data.demoset import DemoSet
+
+    with pytest.raises(OGPOError, match="my.npz: 9 observations but 8 actions and 9 rewards.*re-record"):
+        DemoSet(np.zeros((9, 3)), np.zeros((8, 2)), np.zeros(9), [9], [True], source="my.npz")
+    wild = demos(actions=((5, 1), 1.7))
+    wild.check_action_bounds(-2.0, 2.0, "mine")  # inside wider bounds
+    with pytest.raises(OGPOError, match=r"my_demos.hdf5: actions leave the bounds of task 'mine' \[-1, 1\] in "
+                                        r"episode\(s\) \[1\] \(1 steps; first at step 5.*clip the actions"):
+        wild.check_action_bounds(-1.0, 1.0, "mine")
+    demos(actions=((5, 1), 1.0 + 1e-5)).check_action_bounds(-1.0, 1.0, "mine")  # float rounding is tolerated
+
+
+def test_a_demo_file_with_nan_is_refused_by_pretrain_naming_the_file(tmp_path):
+    """Through a real file and the pipeline: nothing is written for a refused data set."""
+    from ogpo.data.ogbench_npz import write_ogbench_npz
+
+    task = get_task("toy-pointmaze")
+    good = task.expert(3, 0)
+    obs = good.observations.copy()
+    obs[good.episode_ends[0] + 2, 0] = np.nan  # episode 1
+    bad = type(good).__new__(type(good))
+    bad.__dict__.update(good.__dict__)
+    bad.observations = obs
+    write_ogbench_npz(tmp_path / "bad.npz", bad)
+    with pytest.raises(OGPOError, match=r"bad.npz.*observations contain NaN or inf in episode\(s\) \[1\]"):
+        ogpo_pretrain(tmp_path)
+
+
+def ogpo_pretrain(tmp_path):
+    import ogpo
+
+    return ogpo.pretrain("toy-pointmaze", tmp_path / "bc", demos=tmp_path / "bad.npz", overrides=RELIABLE, progress=False)
+
+
+# --------------------------------------------------------------------------------------------------------------
+# SIGKILL at any moment: the resumed run's rows equal the uninterrupted run's
+
+
+def cli_finetune(bc_path: Path, run: Path, env: dict | None = None, kill_after_s: float | None = None) -> int:
+    settings = {**RELIABLE, "train.threads": 1}
+    flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
+    proc = subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
+                             str(run), *flags], env={**os.environ, **(env or {})}, stderr=subprocess.DEVNULL)
+    if kill_after_s is not None:
+        deadline = time.time() + 120
+        while not (run / "checkpoints" / "latest").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        time.sleep(kill_after_s)  # somewhere between checkpoints, mid-episode
+        proc.send_signal(signal.SIGKILL)
+    return proc.wait(timeout=300)
+
+
+def test_sigkill_anywhere_then_resume_equals_the_uninterrupted_run(bc, tmp_path):
+    _, bc_path = bc
+    assert cli_finetune(bc_path, tmp_path / "full") == 0
+    reference = rows(tmp_path / "full")
+    # 7 group files per checkpoint: killed after the 10th file, i.e. between two files of the second checkpoint
+    killed_in_save = cli_finetune(bc_path, tmp_path / "in-save", env={checkpoint_module.KILL_AFTER_FILES: "10"})
+    killed_mid_run = cli_finetune(bc_path, tmp_path / "mid-run", kill_after_s=1.5)
+    assert killed_in_save == killed_mid_run == -signal.SIGKILL
+    leftovers = [p.name for p in (tmp_path / "in-save" / "checkpoints").iterdir() if p.name.startswith(".tmp")]
+    assert leftovers and numbered(tmp_path / "in-save") == numbered(tmp_path / "full")[:1]  # the half-written one
+    for name in ("in-save", "mid-run"):
+        finetune(None, tmp_path / name, resume=True, progress=False)
+        assert rows(tmp_path / name) == reference, name
+    assert not [p for p in (tmp_path / "in-save" / "checkpoints").iterdir() if p.name.startswith(".tmp")]

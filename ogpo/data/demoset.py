@@ -37,26 +37,29 @@ class DemoSet:
         self.rewards = np.asarray(self.rewards, dtype=np.float32)
         self.episode_ends = np.asarray(self.episode_ends, dtype=np.int64)
         self.success = np.asarray(self.success, dtype=bool)
-        n = len(self.observations)
+        n, where = len(self.observations), self.source or "demonstrations"
         if self.observations.ndim != 2 or self.actions.ndim != 2:
-            raise OGPOError(
-                f"{self.source or 'demonstrations'}: observations and actions must be 2-D [steps, dim], got "
-                f"{self.observations.shape} and {self.actions.shape}"
-            )
+            raise OGPOError(f"{where}: observations and actions must be 2-D [steps, dim], got "
+                            f"{self.observations.shape} and {self.actions.shape}")
         if len(self.actions) != n or len(self.rewards) != n:
-            raise OGPOError(
-                f"{self.source or 'demonstrations'}: {n} observations but {len(self.actions)} actions and "
-                f"{len(self.rewards)} rewards; every step needs one of each"
-            )
-        if len(self.episode_ends) == 0 or self.episode_ends[-1] != n or np.any(np.diff(self.episode_ends) <= 0):
-            raise OGPOError(
-                f"{self.source or 'demonstrations'}: episode ends {self.episode_ends[-3:]} do not partition "
-                f"{n} steps into non-empty episodes"
-            )
+            raise OGPOError(f"{where}: {n} observations but {len(self.actions)} actions and {len(self.rewards)} "
+                            f"rewards; every step needs one of each (the file is damaged or was written by a "
+                            f"different convention; re-record or re-export it)")
+        lengths = np.diff(np.concatenate([[0], self.episode_ends]))
+        if len(self.episode_ends) == 0 or self.episode_ends[-1] != n or np.any(lengths <= 0):
+            empty = np.flatnonzero(lengths <= 0)[:5].tolist()
+            raise OGPOError(f"{where}: episode ends {self.episode_ends[-3:].tolist()} do not partition {n} steps into "
+                            f"non-empty episodes" + (f" (episodes {empty} have no steps)" if empty else "")
+                            + "; drop empty episodes before training")
         if len(self.success) != len(self.episode_ends):
-            raise OGPOError(f"{self.source}: {len(self.success)} success flags for {len(self.episode_ends)} episodes")
-        if not (np.isfinite(self.observations).all() and np.isfinite(self.actions).all()):
-            raise OGPOError(f"{self.source or 'demonstrations'}: observations or actions contain NaN or inf")
+            raise OGPOError(f"{where}: {len(self.success)} success flags for {len(self.episode_ends)} episodes")
+        for name in ("observations", "actions", "rewards"):
+            bad = ~np.isfinite(getattr(self, name)).reshape(n, -1).all(1)
+            if bad.any():
+                step = int(np.flatnonzero(bad)[0])
+                episodes = np.unique(self.episode_of_step()[bad])
+                raise OGPOError(f"{where}: {name} contain NaN or inf in episode(s) {episodes[:5].tolist()} (first at "
+                                f"step {step}); drop those episodes (DemoSet.select_episodes) or re-record them")
 
     @property
     def obs_dim(self) -> int:
@@ -74,6 +77,27 @@ class DemoSet:
     def episode_starts(self) -> np.ndarray:
         return np.concatenate([[0], self.episode_ends[:-1]])
 
+    def episode_of_step(self) -> np.ndarray:
+        """[N] index of the episode each step belongs to."""
+        return np.repeat(np.arange(self.num_episodes), np.diff(np.concatenate([[0], self.episode_ends])))
+
+    ACTION_TOLERANCE = 1e-3
+    """Actions may overshoot the task's bounds by this much (float rounding of stored data) before it is an error."""
+
+    def check_action_bounds(self, low, high, task_name: str) -> None:
+        """Raise where actions leave the task's bounds [low, high] (scalars or per dimension): the policy's [-1, 1]
+        box would clip them silently, so the cloned behaviour would not be the recorded one."""
+        low, high = np.broadcast_to(low, (self.act_dim,)), np.broadcast_to(high, (self.act_dim,))
+        outside = ((self.actions < low - self.ACTION_TOLERANCE) | (self.actions > high + self.ACTION_TOLERANCE)).any(1)
+        if outside.any():
+            episodes = np.unique(self.episode_of_step()[outside])
+            step = int(np.flatnonzero(outside)[0])
+            raise OGPOError(
+                f"{self.source or 'demonstrations'}: actions leave the bounds of task {task_name!r} [{low.min():g}, "
+                f"{high.max():g}] in episode(s) {episodes[:5].tolist()} ({int(outside.sum())} steps; first at step "
+                f"{step}: {np.round(self.actions[step].astype(np.float64), 4).tolist()}). Check that the data set's action scaling "
+                f"matches the task's controller, or clip the actions to the bounds before training")
+
     def check_matches(self, obs_dim: int, act_dim: int, task_name: str) -> None:
         """Raise a clear error when the file was recorded for a different task."""
         if self.obs_dim != obs_dim or self.act_dim != act_dim:
@@ -90,8 +114,7 @@ class DemoSet:
         Returns observations [N, obs_dim] and chunks [N, H, act_dim].
         """
         index = np.arange(len(self.observations))[:, None] + np.arange(horizon)[None, :]  # [N, H]
-        episode_of_step = np.repeat(np.arange(self.num_episodes), np.diff(np.concatenate([[0], self.episode_ends])))
-        last_step = self.episode_ends[episode_of_step] - 1  # [N]
+        last_step = self.episode_ends[self.episode_of_step()] - 1  # [N]
         index = np.minimum(index, last_step[:, None])
         return self.observations, self.actions[index]
 
@@ -104,5 +127,5 @@ class DemoSet:
         return DemoSet(
             self.observations[steps], self.actions[steps], self.rewards[steps], np.cumsum(lengths),
             self.success[keep], self.source, self.env_meta,
-            None if self.sim_states is None else self.sim_states[steps],
+            None if self.sim_states is None else self.sim_states[steps], self.model_xml,
         )

@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import shutil
+import signal
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -87,9 +88,19 @@ def file_digest(path: Path) -> dict[str, Any]:
     return {"sha256": digest.hexdigest(), "bytes": path.stat().st_size}
 
 
+KILL_AFTER_FILES = "OGPO_TEST_KILL_AFTER_FILES"
+"""Fault-injection hook for tests: with this environment variable set to N, the process SIGKILLs itself right
+after writing its N-th checkpoint group file, i.e. inside `save_checkpoint` between two files."""
+_files_written = 0
+
+
 def _write_group(path: Path, tensors: dict[str, Tensor]) -> None:
-    """Write one group file (the seam tests patch to simulate a full disk or a kill between two files)."""
+    """Write one group file (the seam tests patch to simulate a full disk, or kill between two files)."""
+    global _files_written
     save_file(tensors, path)
+    _files_written += 1
+    if os.environ.get(KILL_AFTER_FILES) == str(_files_written):
+        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def save_checkpoint(root: Path, name: str, groups: dict[str, Any], meta: dict, keep: int = 0) -> Path:
@@ -98,6 +109,8 @@ def save_checkpoint(root: Path, name: str, groups: dict[str, Any], meta: dict, k
     On any error (a full disk: ENOSPC, EDQUOT) the partial write is removed and the previous checkpoint and
     `latest` are left as they were; the error is raised as an OGPOError naming the cause."""
     root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob(".tmp-*"):  # a write a killed process left half done (one writer per run)
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".tmp-{name}-"))
     try:
         skeletons, files = {}, {}

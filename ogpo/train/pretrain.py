@@ -34,6 +34,7 @@ def pretrain(cfg: RunConfig, run_path: Path | str, demos: DemoSet, progress: boo
                         "checkpoint records it, so evaluate at least 1 episode (50 for a 2%-resolution estimate)")
     task = get_task(t.task).in_env(demos.env_meta)
     demos.check_matches(task.obs_dim, task.act_dim, task.name)
+    demos.check_action_bounds(task.action_low, task.action_high, task.name)
     seed_everything(t.seed, t.threads)
     device = torch.device(t.device)
     run = RunDir(run_path, cfg)
