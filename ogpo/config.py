@@ -194,6 +194,8 @@ class TrainConfig:
     """torch CPU threads (0 keeps torch's default)."""
     precision: str = "fp32"
     """Hidden layers of policy and critic networks: fp32, bf16, or auto (bf16 where the device has native bf16)."""
+    wandb: str = ""
+    """Also log to this Weights & Biases project (empty: off); offline without credentials (`wandb sync` later)."""
     compile: str = "none"
     """Compile the policy and critic networks: none (eager), inductor (torch.compile), cudagraphs (also CUDA graphs; CUDA only)."""
 

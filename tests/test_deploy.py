@@ -98,3 +98,25 @@ def test_training_entry_points_as_functions(tmp_path):
     assert again["env_steps"] == ft["env_steps"]
     with pytest.raises(OGPOError, match="pass --policy BC_RUN_DIR"):
         ogpo.finetune()
+
+
+def test_wandb_tracking_in_offline_mode(tmp_path, monkeypatch):
+    """train.wandb mirrors the run directory's rows and config to an offline W&B run kept in the run directory
+    (its id in RUN/wandb_id, which a resumed run reuses). No network is touched (offline, no credentials)."""
+    pytest.importorskip("wandb")
+    for key, value in {"WANDB_MODE": "offline", "WANDB_SILENT": "true", "WANDB_ERROR_REPORTING": "false",
+                       "WANDB_DISABLE_GIT": "true"}.items():
+        monkeypatch.setenv(key, value)
+    overrides = {**POINTMAZE_SMALL, "pretrain.num_demos": 10, "train.env_steps": 400, "train.wandb": "ogpo-test"}
+    ogpo.pretrain("toy-pointmaze", tmp_path / "bc", overrides=overrides, progress=False)
+    ogpo.finetune(tmp_path / "bc", tmp_path / "ft", overrides=overrides, progress=False)
+    run_id = (tmp_path / "ft" / "wandb_id").read_text()
+    [log] = (tmp_path / "ft" / "wandb").glob(f"offline-run-*-{run_id}/run-{run_id}.wandb")
+    data = log.read_bytes()
+    assert b"online/eval/success_rate" in data and b"online/critic/loss" in data and b"toy-pointmaze" in data
+    from ogpo.train.rundir import wandb_mode
+
+    monkeypatch.delenv("WANDB_MODE")
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.setenv("NETRC", str(tmp_path / "no-netrc"))
+    assert wandb_mode() == "offline"  # no credentials: offline, decided without a connection

@@ -7,6 +7,7 @@ import math
 import os
 import tempfile
 import time
+import uuid
 from pathlib import Path
 
 from ogpo import OGPOError
@@ -35,6 +36,7 @@ class RunDir:
         self._start = time.time()
         self._writer = None
         self._purge_step = purge_step
+        self._tracker = None
 
     @classmethod
     def open_existing(cls, path: Path | str, purge_step: int | None = None) -> "RunDir":
@@ -51,6 +53,13 @@ class RunDir:
 
             self._writer = SummaryWriter(str(self.path), purge_step=self._purge_step)
         return self._writer
+
+    @property
+    def tracker(self):
+        """The Weights & Biases run mirroring this directory (`train.wandb`), opened on first use; None when off."""
+        if self._tracker is None and self.cfg.train.wandb:
+            self._tracker = open_wandb(self.path, self.cfg)
+        return self._tracker
 
     def _count_rows(self) -> int:
         if not self.metrics_path.exists():
@@ -81,10 +90,13 @@ class RunDir:
             f.write(json.dumps(row) + "\n")
             f.flush()
         self.num_rows += 1
-        for key, value in row.items():
-            if key not in ("phase", "env_steps", "time_s") and isinstance(value, float) and math.isfinite(value):
-                self.writer.add_scalar(f"{phase}/{key}", value, step if step is not None else env_steps)
+        scalars = {f"{phase}/{key}": value for key, value in row.items()
+                   if key not in ("phase", "env_steps", "time_s") and isinstance(value, float) and math.isfinite(value)}
+        for key, value in scalars.items():
+            self.writer.add_scalar(key, value, step if step is not None else env_steps)
         self.writer.flush()
+        if self.tracker is not None:
+            self.tracker.log({**scalars, "env_steps": row["env_steps"], "time_s": row["time_s"]})
         return row
 
     def elapsed(self) -> float:
@@ -93,6 +105,33 @@ class RunDir:
     def close(self) -> None:
         if self._writer is not None:
             self._writer.close()
+        if self._tracker is not None:
+            self._tracker.finish()
+            self._tracker = None
+
+
+def wandb_mode() -> str:
+    """WANDB_MODE if set; else online only where credentials exist (WANDB_API_KEY, or a ~/.netrc entry for the
+    W&B host), offline otherwise. No connection is tried to decide, so machines without network never wait."""
+    if os.environ.get("WANDB_MODE"):
+        return os.environ["WANDB_MODE"]
+    netrc = Path(os.environ.get("NETRC", Path.home() / ".netrc"))
+    has_netrc = netrc.exists() and "api.wandb.ai" in netrc.read_text(errors="ignore")
+    return "online" if os.environ.get("WANDB_API_KEY") or has_netrc else "offline"
+
+
+def open_wandb(path: Path, cfg: RunConfig):
+    """A W&B run for run directory `path`: its config, one id kept in `path/wandb_id` so a resumed run continues
+    the same W&B run, files under `path/wandb/`; offline runs sync later with `wandb sync PATH/wandb`."""
+    try:
+        import wandb
+    except ImportError as err:
+        raise OGPOError("train.wandb needs Weights & Biases: pip install 'ogpo[track]'") from err
+    id_file = path / "wandb_id"
+    run_id = id_file.read_text().strip() if id_file.exists() else uuid.uuid4().hex[:8]
+    id_file.write_text(run_id)
+    return wandb.init(project=cfg.train.wandb, id=run_id, resume="allow", name=path.name, dir=str(path),
+                      config=cfg.to_dict(), mode=wandb_mode())
 
 
 def plot_success(rows: list[dict], path: Path, x_key: str, title: str) -> Path | None:
