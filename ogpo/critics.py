@@ -57,7 +57,7 @@ class CriticEnsemble(HiddenAutocast):
         x = torch.cat([obs, actions], dim=-1)
         with self.hidden_precision(x.device):
             hidden = self.net[:-1](x.expand(self.num_heads, *x.shape))
-        return self.net[-1](hidden.float()).squeeze(-1)
+        return self.net[-1](hidden.to(x.dtype)).squeeze(-1)
 
 
 def aggregate(q: Tensor, how: str) -> Tensor:

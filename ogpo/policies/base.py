@@ -226,7 +226,7 @@ class ConditionalMLP(HiddenAutocast):
             hidden = F.linear(x, self.x_in.weight)
             hidden += cond  # in place on the one full-size tensor; safe, as linear's backward does not need its output
             hidden = self.trunk[:-1](hidden)
-        return self.trunk[-1](hidden.float())
+        return self.trunk[-1](hidden.to(x.dtype))
 
 
 class UserNetwork(nn.Module):
