@@ -38,7 +38,10 @@ def test_demoset_matches_the_task_and_its_reward_convention(demos: dict[str, Dem
     assert (demo.obs_dim, demo.act_dim) == (task.obs_dim, task.act_dim)
     assert demo.actions.dtype == np.float32 and np.abs(demo.actions).max() <= 1.0
     assert demo.sim_states is not None and demo.sim_states.shape[0] == len(demo.observations)
-    assert demo.env_meta == default_env_args(name)
+    import robosuite
+
+    assert demo.env_meta == {**default_env_args(name), "env_version": robosuite.__version__}
+    assert demo.model_xml is not None and demo.model_xml.startswith("<mujoco")
     assert f"seed {SEED}" in demo.source and f"noise std {DEFAULT_NOISE_STD}" in demo.source
     for start, end, success in zip(demo.episode_starts, demo.episode_ends, demo.success):
         rewards = demo.rewards[start:end]
