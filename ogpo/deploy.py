@@ -44,6 +44,7 @@ class Policy:
         self.task = task_from_metadata(meta["task"])
         self.horizon, self.act_dim, self.obs_dim = cfg.policy.horizon, self.task.act_dim, self.task.obs_dim
         self.generator = torch.Generator(self.device).manual_seed(seed)
+        self.algorithm = algo  # the fine-tuning method the policy acts through (None for a BC checkpoint)
         if algo is None:  # a BC checkpoint: the GCP itself, as clip-BC evaluated it
             self._sampler = lambda obs: gcp.sample(obs, cfg.train.eval_mode, self.generator)
         elif how == "acting":

@@ -120,6 +120,7 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
          overrides: dict[str, Any] | None = None, final_episodes: int = 50, log=print) -> dict:
     """demos -> clip-BC -> OGPO+ fine-tuning -> a final evaluation on fresh episodes -> plot -> summary; `log`
     receives one line per stage. bf16 hidden layers where the CPU has them natively (README "Benchmarks")."""
+    from ogpo.deploy import load_policy
     from ogpo.envs.registry import get_task, task_from_metadata
     from ogpo.train.evaluate import evaluate, load_acting_policy
     from ogpo.train.online import finetune as train_online
@@ -137,13 +138,17 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
     log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
-    log(f"[4/4] final evaluation ({final_episodes} episodes)")
+    log(f"[4/4] final evaluation ({final_episodes} fresh episodes, of the online actor and of the acting rule)")
     policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
     env_task = task_from_metadata(meta["task"])
     final = evaluate(env_task, policy, normalizer, final_episodes, cfg.train.eval_envs,
                      cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.eval_mode, cfg.train.device)
+    acting = evaluate(env_task, load_policy(root / "ogpo+", "acting", cfg.train.device).algorithm, normalizer,
+                      final_episodes, cfg.train.eval_envs, cfg.train.seed + FINAL_EVAL_SEED_OFFSET, "sde",
+                      cfg.train.device)
     return {"task": env_task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
-            "final_success": final["eval/success_rate"], "final_episodes": final["eval/episodes"],
+            "final_success": final["eval/success_rate"], "final_success_acting": acting["eval/success_rate"],
+            "final_episodes": final["eval/episodes"],
             "env_steps": ft["env_steps"], "wall_time_s": round(time.time() - start, 1), "run_dir": str(root),
             "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
 

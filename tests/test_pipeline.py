@@ -187,7 +187,7 @@ def test_cube_single_through_every_cli_command(tmp_path, capsys):
     assert main(["demo", "--run-dir", str(tmp_path / "demo"), "--final-episodes", "2", "--pretrain.num_demos", "3",
                  *small, *finetune_args]) == 0
     summary = json.loads(capsys.readouterr().out.split("[4/4]")[1].split("\n", 1)[1])
-    assert {"bc_success", "final_success", "env_steps", "wall_time_s"} <= set(summary)
+    assert {"bc_success", "final_success", "final_success_acting", "env_steps", "wall_time_s"} <= set(summary)
     assert (tmp_path / "demo" / "ogpo+" / "success_vs_env_steps.png").exists()
 
 
