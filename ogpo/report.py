@@ -280,8 +280,8 @@ def markdown(report: dict) -> str:
         lines += ["| " + " | ".join(_row(label, s)) + " |" for label, s in entry["labels"].items()]
         lines.append("")
         if entry.get("q_vs_mc_plot"):
-            lines += [f"Critic against Monte-Carlo returns at each run's last evaluation (target critic's Q of the "
-                      f"executed chunk vs the discounted return collected from that decision point on):", "",
+            lines += ["Critic against Monte-Carlo returns at each run's last evaluation (target critic's Q of the "
+                      "executed chunk vs the discounted return collected from that decision point on):", "",
                       f"![{task} Q vs MC]({entry['q_vs_mc_plot']})", "", "| label | mean Q − return | corr(Q, return) |",
                       "|---|---|---|"]
             for label, s in entry["labels"].items():

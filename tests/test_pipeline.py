@@ -27,12 +27,17 @@ POINTMAZE_SMALL = {
 }
 
 
-@pytest.fixture(scope="module")
-def pointmaze_bc(tmp_path_factory):
-    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=POINTMAZE_SMALL)
+def pointmaze_bc_start(tmp_path_factory, overrides: dict) -> tuple:
+    """A small clip-BC start on toy-pointmaze (20 expert demos): (its config, its run directory)."""
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=overrides)
     path = tmp_path_factory.mktemp("bc")
     pretrain(cfg, path, get_task("toy-pointmaze").expert(20, 0), progress=False)
     return cfg, path
+
+
+@pytest.fixture(scope="module")
+def pointmaze_bc(tmp_path_factory):
+    return pointmaze_bc_start(tmp_path_factory, POINTMAZE_SMALL)
 
 
 def test_ogpo_plus_reaches_both_optimal_modes_on_bimodal(tmp_path):

@@ -17,23 +17,18 @@ import numpy as np
 import pytest
 
 from ogpo import OGPOError
-from ogpo.config import build_config
 from ogpo.envs.registry import get_task
 from ogpo.train import checkpoint as checkpoint_module
 from ogpo.train.checkpoint import find_checkpoint, load_checkpoint
 from ogpo.train.online import finetune
-from ogpo.train.pretrain import pretrain
-from test_pipeline import POINTMAZE_SMALL, _comparable
+from test_pipeline import POINTMAZE_SMALL, _comparable, pointmaze_bc_start
 
 RELIABLE = {**POINTMAZE_SMALL, "train.checkpoint_every": 300, "train.keep_checkpoints": 3}
 
 
 @pytest.fixture(scope="module")
 def bc(tmp_path_factory):
-    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=RELIABLE)
-    path = tmp_path_factory.mktemp("bc")
-    pretrain(cfg, path, get_task("toy-pointmaze").expert(20, 0), progress=False)
-    return cfg, path
+    return pointmaze_bc_start(tmp_path_factory, RELIABLE)
 
 
 @pytest.fixture(scope="module")
