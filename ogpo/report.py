@@ -9,6 +9,7 @@ the statistics below are taken over seeds on that grid.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,8 +183,9 @@ def group_runs(runs: list[Run]) -> dict[str, dict[str, list[Run]]]:
 
 # --- the report ----------------------------------------------------------------------------------------------------
 
-def summarize(runs: list[Run]) -> dict:
-    """The report's numbers for the seeds of one (task, label)."""
+def summarize(runs: list[Run], root: Path | None = None) -> dict:
+    """The report's numbers for the seeds of one (task, label); run paths relative to `root` when given (so a
+    committed report names no machine's directories)."""
     grid = common_grid([r.steps for r in runs], min(r.eval_every for r in runs))  # (G,)
     curves = np.stack([on_grid(r.steps, r.success, grid) for r in runs])  # (S, G)
     mean, half = t_interval(curves)
@@ -191,7 +193,7 @@ def summarize(runs: list[Run]) -> dict:
     final_mean, final_half = t_interval(final)
     dip_value, dip_step = dip(grid, mean)
     summary = {
-        "seeds": [r.seed for r in runs], "runs": [str(r.path) for r in runs],
+        "seeds": [r.seed for r in runs], "runs": [str(r.path.relative_to(root) if root else r.path) for r in runs],
         "env_steps": sorted({r.env_steps for r in runs}), "eval_episodes": sorted({r.eval_episodes for r in runs}),
         "start": float(mean[0]),
         "final": {"mean": float(final_mean), "ci": None if final_half is None else float(final_half),
@@ -307,8 +309,11 @@ def build_report(paths: list[Path | str], out: Path | str = "report", title: str
     out.mkdir(parents=True, exist_ok=True)
     report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps,
               "metric": metric, "tasks": {}}
+    every = [run.path for labels in groups.values() for runs in labels.values() for run in runs]
+    root = Path(os.path.commonpath(every)) if len(every) > 1 else every[0].parent
+    report["runs_root"] = root.name  # runs are named relative to it
     for task, labels in groups.items():
-        summaries = {label: summarize(runs) for label, runs in labels.items()}
+        summaries = {label: summarize(runs, root) for label, runs in labels.items()}
         plot = plot_task(task, summaries, out / f"{task}.png", title)
         pairs = {}
         for label, runs in labels.items():

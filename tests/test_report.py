@@ -183,6 +183,7 @@ def test_report_pools_the_last_q_vs_mc_evaluation_and_reads_the_chosen_metric(tm
     per_run = entry["labels"]["ogpo+"]["q_vs_mc"]
     assert [r["bias"] for r in per_run] == [1.0, 3.0] and all(r["corr"] == pytest.approx(1.0) for r in per_run)
     assert (tmp_path / "out" / entry["q_vs_mc_plot"]).exists() and "| ogpo+ | 2.00 | 1.00 |" in text
+    assert entry["labels"]["ogpo+"]["runs"] == ["seed0", "seed1"]  # relative: no machine's directories
     acting, _ = build_report([tmp_path], tmp_path / "acting", metric="eval_acting")
     assert acting["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]["final"]["mean"] == 1.0
     assert "steps to 95%" in text
