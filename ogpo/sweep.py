@@ -26,7 +26,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from ogpo import OGPOError
+from ogpo import Interrupted, OGPOError
 from ogpo.algos import ALGORITHMS
 from ogpo.pipeline import DEMO_SEED_OFFSET, generate_demos
 from ogpo.config import RunConfig, apply_overrides, build_config
@@ -380,7 +380,7 @@ class BCResult:
 class Outcome:
     job: Job
     status: str
-    """skipped, finished or failed."""
+    """skipped, finished, failed, pending (left alone by --retry-failed) or interrupted (stopped on a signal)."""
     message: str = ""
     env_steps: int | None = None
     final_success: float | None = None
@@ -428,6 +428,8 @@ def execute(job: Job, bc: BCResult, preset: str, extra: dict, progress: bool = F
         return Outcome(job, "failed", f"its BC start {bc.path} failed")
     try:
         summary = train(job, bc.path, preset, extra, progress)
+    except Interrupted as err:  # SIGTERM / SIGINT: checkpointed, resumed by the next sweep like any cut run
+        return Outcome(job, "interrupted", str(err), seconds=time.time() - start)
     except Exception as err:  # noqa: BLE001 - one failed run does not stop the others
         return Outcome(job, "failed", failure(err, job.path), seconds=time.time() - start)
     (job.path / "sweep_error.txt").unlink(missing_ok=True)
@@ -466,7 +468,7 @@ def start_line(job: Job) -> str:
 
 def outcome_line(outcome: Outcome) -> str:
     where = outcome.job.spec.describe()
-    if outcome.status in ("failed", "pending"):
+    if outcome.status in ("failed", "pending", "interrupted"):
         return f"{where}: {outcome.status} ({outcome.message})"
     detail = f"final success {outcome.final_success:.3f} at {outcome.env_steps} env steps"
     if outcome.status == "skipped":
@@ -611,7 +613,8 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
         return []
     outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out)
     print(summary_table(outcomes))
-    counts = {status: sum(o.status == status for o in outcomes) for status in ("finished", "skipped", "failed", "pending")}
+    counts = {status: sum(o.status == status for o in outcomes)
+              for status in ("finished", "skipped", "failed", "pending", "interrupted")}
     print(", ".join(f"{n} {status}" for status, n in counts.items()))
     return outcomes
 
@@ -622,6 +625,10 @@ def sweep_from_args(args: argparse.Namespace) -> list[Outcome]:
     outcomes = run_sweep(grid, Path(args.out), args.local, args.address, args.cpus_per_run, args.dry_run,
                          args.retry_failed)
     failed = [o for o in outcomes if o.status == "failed"]
+    stopped = [o for o in outcomes if o.status == "interrupted"]
+    if stopped and not failed:
+        raise Interrupted(f"{len(stopped)} of {len(outcomes)} runs stopped on a signal after a checkpoint; the same "
+                          "command resumes them")
     if failed:
         raise OGPOError(f"{len(failed)} of {len(outcomes)} runs failed (see above; errors in "
                         f"{Path(args.out) / STATE_FILE}); the same command resumes the others, and with "

@@ -92,7 +92,7 @@ def test_local_grid_writes_one_run_dir_per_cell_from_one_shared_bc(local_sweep):
     for seed in (0, 1):  # one BC start: both OGPO+ labels evaluate the same policy at env step 0
         assert rows(task / f"ogpo+/seed{seed}")[0] == rows(task / f"ogpo+/bon/seed{seed}")[0]
     assert run_lines(text) == {run: ["started", "finished"] for run in RUNS}
-    assert "6 finished, 0 skipped, 0 failed, 0 pending" in text
+    assert "6 finished, 0 skipped, 0 failed, 0 pending, 0 interrupted" in text
 
 
 def test_rerun_skips_every_finished_run(local_sweep, capsys):
@@ -235,3 +235,20 @@ def test_missing_ray_says_how_to_install_it(tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert "pip install 'ogpo[sweep]'" in err and "--local" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_a_run_stopped_by_a_signal_is_resumed_not_held_as_failed(local_sweep, tmp_path, monkeypatch, capsys):
+    from ogpo import Interrupted, sweep
+
+    _, finished, _ = local_sweep
+    real = sweep.finetune
+    monkeypatch.setattr(sweep, "finetune", lambda *a, **k: (_ for _ in ()).throw(Interrupted("stopped by SIGTERM")))
+    args = ["sweep", "--out", str(tmp_path / "out"), "--local", "--tasks", "toy-bimodal", "--algos", "ogpo+",
+            "--seeds", "0", "--bc", f"toy-bimodal={finished / 'toy-bimodal' / 'bc'}",
+            *(f"--set={key}={value}" for key, value in SMALL.items())]
+    assert main(args) == Interrupted.EXIT_CODE
+    out, err = capsys.readouterr()
+    assert run_lines(out) == {"ogpo+/seed0": ["started", "interrupted"]} and "the same command resumes them" in err
+    assert not (tmp_path / "out" / "sweep_state.json").exists()  # nothing recorded as failed
+    monkeypatch.setattr(sweep, "finetune", real)
+    assert main(args) == 0 and run_lines(capsys.readouterr().out)["ogpo+/seed0"][-1] == "finished"
