@@ -16,7 +16,7 @@ $(BIN)/python:
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml
 	@if [ -n "$(TORCH_SPEC)" ]; then $(BIN)/pip install -q "$(TORCH_SPEC)"; fi
-	$(BIN)/pip install -q -e ".[test,sweep,track]"
+	$(BIN)/pip install -q -e ".[test,sweep,track,video]"
 	$(BIN)/pip install -q --no-deps $(ROBOSUITE_SPEC)
 	touch $@
 

@@ -70,6 +70,14 @@ class ReplayBuffer:
         ended = rows[done]
         self.episode_start[ended] = self.count[ended]
 
+    def close_episodes(self, rows: Tensor) -> None:
+        """End each row's current episode at its last stored step, as truncated (a simulator fault ended it
+        after that step; the faulty step itself is never stored). Rows whose episode has no stored step yet
+        are left as they are."""
+        open_rows = rows[self.count[rows] > self.episode_start[rows]]
+        self.done[open_rows, (self.count[open_rows] - 1) % self.row_capacity] = True
+        self.episode_start[open_rows] = self.count[open_rows]
+
     def _mark_successful(self, row: int) -> None:
         end = int(self.count[row])
         start = max(int(self.episode_start[row]), end - self.row_capacity)

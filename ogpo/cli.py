@@ -83,7 +83,7 @@ def cmd_pretrain(args) -> dict:
 
     overrides = _overrides(args)  # first: a --config file may set the preset
     summary = pretrain(run_dir=args.run_dir, demos=args.demos, demo_filter=args.filter, preset=args.preset,
-                       overrides=overrides)
+                       overrides=overrides, resume=args.resume)
     print(json.dumps(summary))
     return summary
 
@@ -104,14 +104,22 @@ def cmd_eval(args) -> dict:
     from ogpo.envs.registry import task_from_metadata
     from ogpo.train.evaluate import evaluate, load_acting_policy
 
+    from ogpo.video import VideoRequest, prepare_rendering
+
     policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device)
     task = task_from_metadata(meta["task"])
+    video = None
+    if args.video:
+        prepare_rendering(task)  # before the simulator is imported
+        video = VideoRequest(Path(args.video), min(args.video_episodes, args.episodes))
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device)
+    result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device,
+                      video=video)
     out = {"task": task.name, "checkpoint": str(args.checkpoint), "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
-           "return": result["eval/return"], "length": result["eval/length"]}
+           "return": result["eval/return"], "length": result["eval/length"],
+           **({"videos": [str(path) for path in video.written]} if video else {})}
     print(json.dumps(out))
     return out
 
@@ -182,6 +190,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
                    "generate with the task's scripted expert")
     p.add_argument("--filter", help="robomimic mask/<filter> split to train on, e.g. train")
     p.add_argument("--run-dir")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue a BC run that SIGTERM / SIGINT stopped (its own config and demonstrations)")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
     _config_parser(p, ("policy", "pretrain", "train"), argv)
@@ -213,6 +223,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=12345)
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0)
+    p.add_argument("--video", metavar="DIR", help="write MP4s of the first episodes here (offscreen rendering)")
+    p.add_argument("--video-episodes", type=int, default=4, help="episodes to film with --video")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("config", help="print the fully resolved config (preset, task, algo, flags) as TOML")

@@ -176,6 +176,14 @@ class TrainConfig:
     """Parallel environments used by evaluation."""
     env_workers: int = -1
     """Worker processes stepping the envs: -1 auto (one per core for slow simulators such as robosuite), 0 none."""
+    video_every: int = 0
+    """Film evaluation episodes every this many env steps (MP4s under RUN/videos/<step>/, TensorBoard video/eval); 0 off."""
+    video_episodes: int = 2
+    """Episodes filmed per filmed evaluation (the first ones, the same initial states each time)."""
+    env_fault_limit: int = 10
+    """Simulator faults (PhysicsError, non-finite state, a dead env worker) tolerated per window before the run stops."""
+    env_fault_window: int = 100
+    """Episodes (training or evaluation, per env set) over which env_fault_limit counts faults."""
     eval_mode: str = "ode"
     """Sampling used by evaluation: ode or sde."""
     eval_policy: str = "online"

@@ -61,14 +61,31 @@ def _run_dir(run_dir: str | Path | None, default: str) -> Path:
 
 def pretrain(task: str | None = None, run_dir: str | Path | None = None, *, demos: str | Path | DemoSet | None = None,
              demo_filter: str | None = None, preset: str = "cpu", overrides: dict[str, Any] | None = None,
-             progress: bool = True) -> dict:
-    """Clip-BC on `demos` (a file, a folder, a data-set root, a DemoSet, or None for the scripted expert)."""
-    from ogpo.train.pretrain import pretrain as train_bc
+             resume: str | Path | None = None, progress: bool = True) -> dict:
+    """Clip-BC on `demos` (a file, a folder, a data-set root, a DemoSet, or None for the scripted expert), or
+    `resume` a stopped BC run (on the demonstrations it recorded, unless `demos` is given)."""
+    from ogpo.train.checkpoint import find_checkpoint, load_checkpoint
+    from ogpo.train.pretrain import STOPPED, pretrain as train_bc
 
-    cfg = build_config(preset, task=task, overrides=overrides)
-    path = _run_dir(run_dir, f"{cfg.train.task}-bc")
-    demoset = demos if isinstance(demos, DemoSet) else load_or_generate_demos(cfg, demos, demo_filter, path)
-    return {"run_dir": str(path), **train_bc(cfg, path, demoset, progress=progress)}
+    if resume:
+        meta, _ = load_checkpoint(find_checkpoint(resume, STOPPED).path, groups=())
+        cfg, path = RunConfig.from_dict(meta["config"]), Path(resume)
+        if demos is None:
+            demos, demo_filter = meta["demos"]["file"], meta["demos"]["filter"]
+            if demos is None:
+                raise OGPOError(f"{resume} was trained on demonstrations passed as a DemoSet; pass them again")
+    else:
+        cfg = build_config(preset, task=task, overrides=overrides)
+        path = _run_dir(run_dir, f"{cfg.train.task}-bc")
+    if isinstance(demos, DemoSet):
+        demoset, demo_file = demos, None
+    else:
+        from ogpo.envs.registry import get_task
+
+        demoset = load_or_generate_demos(cfg, demos, demo_filter, path)
+        demo_file = str(Path(demos or path / get_task(cfg.train.task).demo_file).resolve())
+    return {"run_dir": str(path), **train_bc(cfg, path, demoset, progress=progress, resume=bool(resume),
+                                             demo_file=demo_file, demo_filter=demo_filter)}
 
 
 def finetune_config(policy: str | Path, preset: str = "cpu", algo: str | None = None,

@@ -27,6 +27,26 @@ def task_metadata(task: Task) -> dict:
             "action_low": task.action_low, "action_high": task.action_high, "env_meta": task.env_meta}
 
 
+def rng_state() -> tuple[dict, dict]:
+    """The torch (CUDA), numpy and python RNG states, as (tensors, JSON) for a checkpoint."""
+    tensors = {"torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        tensors["cuda"] = torch.cuda.get_rng_state()
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    return tensors, {"numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]], "python": [py_state[0], list(py_state[1]), py_state[2]]}
+
+
+def set_rng_state(tensors: dict, meta: dict) -> None:
+    torch.set_rng_state(tensors["torch"])
+    if "cuda" in tensors and torch.cuda.is_available():
+        torch.cuda.set_rng_state(tensors["cuda"])
+    name, keys, *rest = meta["numpy"]
+    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
+    version, internal, gauss = meta["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
 class StopSignals:
     """SIGTERM and SIGINT (cluster preemption, `ray cancel`, Ctrl-C) ask a long loop to stop at its next safe
     point: the first sets `requested` to the signal's name, which the loop polls; a second raises

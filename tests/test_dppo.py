@@ -363,3 +363,24 @@ def test_finetune_checkpoints_mid_rollout_and_resumes_exactly(tmp_path, pointmaz
     assert acting.sample(obs, "ode", torch.Generator().manual_seed(0)).shape == (8, 2 * cfg.policy.horizon)
     rows = [r for r in (tmp_path / "full" / "metrics.jsonl").read_text().splitlines() if "dppo/env_steps_used" in r]
     assert rows
+
+
+def test_a_fault_before_a_chunks_first_step_ends_the_episode_at_the_previous_chunk(monkeypatch):
+    # A simulator fault on the first step of env 1's second chunk: no step of that chunk is stored, so the episode
+    # ends (truncated) at the env's previous rollout entry, as it does in the replay buffer.
+    from test_env_faults import FAULTS_VAR, FaultyPointMaze
+    from dataclasses import replace
+    from ogpo.envs.registry import episode_seed
+
+    horizon = small_algo().horizon
+    monkeypatch.setenv(FAULTS_VAR, f"raise@{episode_seed(0, 1, 0)}@{horizon}")
+    algo = small_algo()
+    driver = Driver(algo)
+    driver.envs.close()
+    driver.envs = VecEnv(replace(get_task("toy-pointmaze"), make_env=FaultyPointMaze), NUM_ENVS, 0, workers=0)
+    driver.envs.start()
+    driver.chunk()
+    assert not algo._rollout["truncated"][0][1]
+    driver.chunk()
+    assert driver.last.faulted == [1] and not driver.last.stepped[:, 1].any()
+    assert algo._rollout["truncated"][0][1] and driver.replay.done[1, horizon - 1]

@@ -231,3 +231,76 @@ def test_sigkill_anywhere_then_resume_equals_the_uninterrupted_run(bc, tmp_path)
         finetune(None, tmp_path / name, resume=True, progress=False)
         assert rows(tmp_path / name) == reference, name
     assert not [p for p in (tmp_path / "in-save" / "checkpoints").iterdir() if p.name.startswith(".tmp")]
+
+
+# --------------------------------------------------------------------------------------------------------------
+# Pretraining stops gracefully too, and its resume equals the uninterrupted run
+
+
+def cli_pretrain(run: Path, stop_after_first_eval: bool = False) -> subprocess.CompletedProcess:
+    settings = {"pretrain.max_steps": 4000, "pretrain.eval_every": 1000, "pretrain.eval_episodes": 4,
+                "pretrain.clip_threshold": 0.0, "pretrain.num_demos": 20, "train.eval_envs": 4, "train.threads": 1,
+                "policy.hidden_dim": 32, "policy.num_layers": 2}
+    command = [sys.executable, "-m", "ogpo.cli", "pretrain", "--task", "toy-pointmaze", "--run-dir", str(run),
+               *(f"--{k}={v}" for k, v in settings.items())]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    if stop_after_first_eval:
+        deadline = time.time() + 120
+        while not (run / "checkpoints" / "latest").exists() and time.time() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=300)
+    return subprocess.CompletedProcess(command, proc.returncode, out, err)
+
+
+def test_sigterm_stops_pretraining_with_a_checkpoint_and_resume_equals_the_uninterrupted_run(tmp_path):
+    import ogpo
+    from safetensors.torch import load_file
+
+    assert cli_pretrain(tmp_path / "full").returncode == 0
+    stopped = cli_pretrain(tmp_path / "stopped", stop_after_first_eval=True)
+    assert stopped.returncode == 75 and "stopped by SIGTERM at BC step" in stopped.stderr
+    assert f"ogpo pretrain --resume {tmp_path / 'stopped'}" in stopped.stderr
+    meta, _ = load_checkpoint(tmp_path / "stopped", groups=())
+    assert meta["kind"] == "bc-stopped" and 1000 <= meta["loop"]["done"] < 4000
+    with pytest.raises(OGPOError, match="stopped before clip-BC finished.*ogpo pretrain --resume"):
+        ogpo.finetune(tmp_path / "stopped", tmp_path / "ft", progress=False)
+    ogpo.pretrain(resume=tmp_path / "stopped", progress=False)
+    assert rows(tmp_path / "stopped") == rows(tmp_path / "full")
+    assert not (tmp_path / "stopped" / "checkpoints" / "stopped").exists()
+    final = [load_file(tmp_path / name / "checkpoints" / "bc" / "policy.safetensors") for name in ("full", "stopped")]
+    assert final[0].keys() == final[1].keys() and all((final[0][k] == final[1][k]).all() for k in final[0])
+
+
+def test_a_full_disk_while_writing_metrics_leaves_whole_rows_and_a_clear_error(tmp_path, monkeypatch):
+    from ogpo.config import build_config
+    from ogpo.train import rundir as rundir_module
+
+    run = rundir_module.RunDir(tmp_path / "run", build_config("cpu", task="toy-pointmaze"))
+    run.log("online", 0, {"eval/success_rate": 0.5})
+    before = (tmp_path / "run" / "metrics.jsonl").read_bytes()
+
+    class HalfWrite:  # the disk fills up halfway through the row
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, data):
+            self.f.write(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        def __getattr__(self, name):
+            return getattr(self.f, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self.f.close()
+
+    real_open = open
+    monkeypatch.setattr(rundir_module, "open", lambda *a, **k: HalfWrite(real_open(*a, **k)), raising=False)
+    with pytest.raises(OGPOError, match=r"writing a metric row .* failed \(No space left on device\); the rows before "
+                                        r"it and the last checkpoint are intact.*--resume"):
+        run.log("online", 100, {"eval/success_rate": 0.75})
+    assert (tmp_path / "run" / "metrics.jsonl").read_bytes() == before and run.num_rows == 1
+    run.close()

@@ -228,6 +228,7 @@ class DPPO(Algorithm):
             raise OGPOError(f"DPPO was built for train.num_envs={self.num_envs} envs, got a chunk of "
                             f"{stepped.shape[1]} envs acted on {obs.shape[0]} observations")
         steps = stepped.sum(0)  # [n]
+        self._end_at_previous_chunk([i for i in chunk.faulted if steps[i] == 0])
         active = np.flatnonzero(steps > 0)
         if len(active) == 0:
             return
@@ -245,6 +246,16 @@ class DPPO(Algorithm):
         for k, v in new.items():
             self._rollout[k].append(v)
         self._stored += len(active)
+
+    def _end_at_previous_chunk(self, envs: list[int]) -> None:
+        """A simulator fault ended these envs' episodes before their chunk took a step: each episode ends, truncated,
+        with the env's latest chunk in the rollout (if it is still in this rollout)."""
+        for env in envs:
+            for envs_k, truncated_k in zip(reversed(self._rollout["env"]), reversed(self._rollout["truncated"])):
+                hit = (envs_k == env).nonzero()
+                if len(hit):
+                    truncated_k[hit[0, 0]] = True
+                    break
 
     def _next_obs(self, replay: ReplayBuffer, env: Tensor, time: Tensor) -> Tensor:
         """Normalised observation after each stored chunk, read from the replay rows the loop fills in step."""

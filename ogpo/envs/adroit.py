@@ -31,7 +31,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from ogpo.envs.registry import Task, register
+from ogpo.envs.registry import Task, register, render_kwargs
 
 
 def import_gymnasium_robotics() -> None:
@@ -101,10 +101,11 @@ class _AdroitConvention(gymnasium.Wrapper):
         return np.asarray(obs, dtype=np.float32), reward, bool(terminated), bool(truncated), info
 
 
-def _make_env(spec: _Spec) -> gymnasium.Env:
+def _make_env(spec: _Spec, render: bool = False) -> gymnasium.Env:
     import_gymnasium_robotics()
     # The passive checker only re-reports the float64 observation space, which the wrapper replaces.
-    env = gymnasium.make(spec.env_id, max_episode_steps=spec.max_episode_steps, disable_env_checker=True)
+    env = gymnasium.make(spec.env_id, max_episode_steps=spec.max_episode_steps, disable_env_checker=True,
+                         **(render_kwargs() if render else {}))
     return _AdroitConvention(env, spec)
 
 
@@ -116,6 +117,7 @@ for _name, _spec in _TASKS.items():
         act_dim=_spec.act_dim,
         max_episode_steps=_spec.max_episode_steps,
         make_env=functools.partial(_make_env, _spec),
+        make_render_env=functools.partial(_make_env, _spec, render=True),
         reward=(
             f"D4RL's dense {_name} reward (gymnasium-robotics AdroitHand*-v1"
             f"{' with the v2 sign fix of the hand-to-object term' if _spec.palm_to else ''}); success = "

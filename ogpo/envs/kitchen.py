@@ -28,7 +28,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from ogpo.envs.registry import Task, register
+from ogpo.envs.registry import Task, register, render_kwargs
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 59, 9, 280
 
@@ -80,14 +80,14 @@ class _KitchenConvention(gymnasium.Wrapper):
         return obs, float(reward), bool(terminated), bool(truncated), info
 
 
-def _make_env(subtasks: tuple[str, ...]) -> gymnasium.Env:
+def _make_env(subtasks: tuple[str, ...], render: bool = False) -> gymnasium.Env:
     from ogpo.envs.adroit import import_gymnasium_robotics
 
     import_gymnasium_robotics()
     # The passive checker only warns that the env reuses its observation arrays; the wrapper returns fresh ones.
     env = gymnasium.make(
         "FrankaKitchen-v1", tasks_to_complete=list(subtasks), max_episode_steps=MAX_EPISODE_STEPS,
-        disable_env_checker=True,
+        disable_env_checker=True, **(render_kwargs() if render else {}),
     )
     return _KitchenConvention(env, subtasks)
 
@@ -100,6 +100,7 @@ for _name, _spec in _TASKS.items():
         act_dim=ACT_DIM,
         max_episode_steps=MAX_EPISODE_STEPS,
         make_env=functools.partial(_make_env, _spec.subtasks),
+        make_render_env=functools.partial(_make_env, _spec.subtasks, render=True),
         reward=(
             f"number of subtasks ({', '.join(_spec.subtasks)}) newly completed at the step (return = subtasks "
             f"done, 0-4); success = all four, which ends the episode"

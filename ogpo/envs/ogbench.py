@@ -27,7 +27,7 @@ import numpy as np
 
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.experts import rollout_demos
-from ogpo.envs.registry import Task, register
+from ogpo.envs.registry import Task, register, render_kwargs
 
 DEFAULT_NOISE_STD = 0.1
 """Std of the Gaussian noise added to every oracle action before clipping to [-1, 1].
@@ -300,12 +300,12 @@ class _SingleTaskConvention(gymnasium.Wrapper):
         return np.asarray(obs, dtype=np.float32), 0.0 if success else -1.0, bool(terminated), bool(truncated), info
 
 
-def _make_env(spec: _Spec) -> gymnasium.Env:
+def _make_env(spec: _Spec, render: bool = False) -> gymnasium.Env:
     with _quiet_ogbench():
         import ogbench  # noqa: F401  (registers the OGBench env ids with gymnasium)
 
         # The passive checker only re-reports OGBench's float64 observation space, which the wrapper replaces.
-        env = gymnasium.make(spec.env_id, disable_env_checker=True)
+        env = gymnasium.make(spec.env_id, disable_env_checker=True, **(render_kwargs() if render else {}))
     return _SingleTaskConvention(env, spec)
 
 
@@ -331,6 +331,7 @@ for _name, _spec in _TASKS.items():
         act_dim=_spec.act_dim,
         max_episode_steps=_spec.max_episode_steps,
         make_env=functools.partial(_make_env, _spec),
+        make_render_env=functools.partial(_make_env, _spec, render=True),
         reward=f"-1 per step until {_spec.goal}, 0 on the success step, which ends the episode",
         demo_source=(
             f"OGBench oracle (ogbench.manipspace.oracles), steered to the task goal, action noise std "

@@ -7,7 +7,7 @@ the observation is `[agent_x, agent_y, block_x, block_y, block_angle]` (the layo
 `clip(coverage / 0.95, 0, 1)` where coverage is the fraction of the goal T's area the block covers; success is
 coverage > 0.95 (the env's `is_success`), where the env terminates. 300 steps, as in diffusion_policy.
 
-Nothing is rendered: with `obs_type="state"` the env draws only when `render()` is called.
+Nothing is rendered: with `obs_type="state"` the env draws only when `render()` is called (videos).
 
 Demonstrations: diffusion_policy's `pusht/pusht_cchi_v7_replay.zarr` and LeRobot's `lerobot/pusht` (human
 teleoperation), or locally `Task.expert`: a scripted push planner that reads the simulator state (`_PushPlanner`,
@@ -20,6 +20,7 @@ Measured here (2 shared cores, one process, uniform random actions, through the 
 
 from __future__ import annotations
 
+import functools
 import heapq
 import math
 import os
@@ -30,7 +31,7 @@ import numpy as np
 
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.experts import rollout_demos
-from ogpo.envs.registry import Task, register
+from ogpo.envs.registry import RENDER_SIZE, Task, register
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
 ARENA = 512.0
@@ -68,12 +69,13 @@ def _import_gym_pusht() -> None:
     import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 
 
-def _make_env() -> gymnasium.Env:
+def _make_env(render: bool = False) -> gymnasium.Env:
     _import_gym_pusht()
 
     # The passive checker only re-reports the float64 observation space, which the wrapper replaces.
+    size = {"visualization_width": RENDER_SIZE, "visualization_height": RENDER_SIZE} if render else {}
     env = gymnasium.make(
-        "gym_pusht/PushT-v0", obs_type="state", max_episode_steps=MAX_EPISODE_STEPS, disable_env_checker=True,
+        "gym_pusht/PushT-v0", obs_type="state", max_episode_steps=MAX_EPISODE_STEPS, disable_env_checker=True, **size,
     )
     return _PushTConvention(env)
 
@@ -319,6 +321,7 @@ register(Task(
     act_dim=ACT_DIM,
     max_episode_steps=MAX_EPISODE_STEPS,
     make_env=_make_env,
+    make_render_env=functools.partial(_make_env, render=True),
     reward=(
         "the env's coverage reward clip(coverage / 0.95, 0, 1) each step; success = coverage > 0.95, which ends "
         "the episode"

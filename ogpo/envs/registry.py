@@ -8,6 +8,7 @@ success). The episode limit is enforced by `VecEnv`, so wrappers need not trunca
 
 from __future__ import annotations
 
+import functools
 import importlib
 from dataclasses import dataclass, field, replace
 from typing import Callable
@@ -35,6 +36,9 @@ class Task:
     """Where demonstrations come from (scripted expert, public data set)."""
     expert: Callable[[int, int], DemoSet] | None = None
     """`expert(num_episodes, seed)` rolls a local scripted expert and returns its demonstrations."""
+    make_render_env: Callable[[], "object"] | None = None
+    """Builds the same env with offscreen rendering, `render()` returning an RGB frame [H, W, 3] uint8 (videos);
+    None: the task cannot render."""
     demo_file: str = "demos.npz"
     """File name local expert demonstrations are written to; its suffix picks the format (`write_demos`)."""
     action_low: float | tuple[float, ...] = -1.0
@@ -59,6 +63,15 @@ class Task:
         return replace(self.with_env_meta(self, env_meta), env_meta=env_meta)
     defaults: dict = field(default_factory=dict)
     """Per-task overrides of the run config, applied on top of the chosen preset."""
+
+
+RENDER_SIZE = 256
+"""Width and height (pixels) of the frames render envs return."""
+
+
+def render_kwargs() -> dict:
+    """What gymnasium's MuJoCo envs (OGBench, gymnasium-robotics) take to render RGB frames offscreen."""
+    return {"render_mode": "rgb_array", "width": RENDER_SIZE, "height": RENDER_SIZE}
 
 
 _REGISTRY: dict[str, Task] = {}
@@ -99,10 +112,10 @@ class GymTaskEnv:
     """A gymnasium env in the task convention: float32 observations, `info["success"]` a bool read from the
     first of SUCCESS_KEYS the env reports (an error naming them when it reports neither)."""
 
-    def __init__(self, env_id: str):
+    def __init__(self, env_id: str, render_mode: str | None = None):
         import gymnasium
 
-        self.env = gymnasium.make(env_id)
+        self.env = gymnasium.make(env_id, **({"render_mode": render_mode} if render_mode else {}))
         self.env_id = env_id
         self.observation_space, self.action_space = self.env.observation_space, self.env.action_space
 
@@ -119,6 +132,9 @@ class GymTaskEnv:
                             f"info['success'] from the env (or a wrapper), or register a Task with "
                             f"package.module:factory")
         return np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated), {**info, "success": bool(info[key])}
+
+    def render(self):
+        return self.env.render()
 
     def close(self) -> None:
         self.env.close()
@@ -147,7 +163,8 @@ def _gym_task(spec: str) -> Task:
         env.close()
     return Task(name=spec, suite="gymnasium", obs_dim=int(env.observation_space.shape[0]),
                 act_dim=int(env.action_space.shape[0]), max_episode_steps=int(limit),
-                make_env=lambda: GymTaskEnv(env_id), reward="the env's own reward",
+                make_env=functools.partial(GymTaskEnv, env_id),
+                make_render_env=functools.partial(GymTaskEnv, env_id, "rgb_array"), reward="the env's own reward",
                 demo_source="your demonstrations (--demos FILE in any supported format)",
                 action_low=tuple(float(v) for v in low), action_high=tuple(float(v) for v in high))
 

@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 
 from ogpo import OGPOError
-from ogpo.envs.registry import Task, register
+from ogpo.envs.registry import RENDER_SIZE, Task, register
 
 # The controller of robomimic's data sets, in robosuite 1.4's per-arm format (as their `env_args` store it).
 ROBOMIMIC_OSC_POSE = {
@@ -56,6 +56,8 @@ class _Spec:
     dataset: str
     """The robomimic low-dim file the authors train on, relative to a robomimic `datasets/` root."""
     extra_kwargs: tuple[tuple[str, Any], ...] = ()
+    video_camera: str = "agentview"
+    """The camera videos are rendered from (the authors' image tasks: agentview; tool_hang sideview)."""
 
 
 _TASKS: dict[str, _Spec] = {
@@ -63,7 +65,8 @@ _TASKS: dict[str, _Spec] = {
     "can": _Spec("PickPlaceCan", 1, 14, 300, "the can is in its bin", "can/ph/low_dim_v15.hdf5"),
     # The authors fine-tune square from the multi-human (MH) set and give tool_hang 1000 steps (robomimic: 700).
     "square": _Spec("NutAssemblySquare", 1, 14, 400, "the square nut is on its peg", "square/mh/low_dim_v15.hdf5"),
-    "tool_hang": _Spec("ToolHang", 1, 44, 1000, "the tool hangs on the frame", "tool_hang/ph/low_dim_v15.hdf5"),
+    "tool_hang": _Spec("ToolHang", 1, 44, 1000, "the tool hangs on the frame", "tool_hang/ph/low_dim_v15.hdf5",
+                       video_camera="sideview"),
     "transport": _Spec("TwoArmTransport", 2, 41, 800, "the hammer is in the target bin",
                        "transport/ph/low_dim_v15.hdf5", (("env_configuration", "single-arm-opposed"),)),
 }
@@ -102,8 +105,9 @@ def _quiet_robosuite() -> Iterator[None]:
         logger.removeFilter(only_errors)
 
 
-def make_robosuite_env(env_args: dict):
-    """The raw robosuite env for robomimic `env_args`, controller converted to robosuite 1.5 and rendering off."""
+def make_robosuite_env(env_args: dict, render: bool = False):
+    """The raw robosuite env for robomimic `env_args`, controller converted to robosuite 1.5, rendering off (or
+    offscreen only, for videos)."""
     with _quiet_robosuite():
         try:
             import robosuite
@@ -117,24 +121,33 @@ def make_robosuite_env(env_args: dict):
         robots = [robots] if isinstance(robots, str) else list(robots)
         controller = kwargs.pop("controller_configs")
         kwargs["controller_configs"] = refactor_composite_controller_config(controller, robots[0], ["right"])
-        # Rendering and camera observations are never used by low-dim policies; `ignore_done` because the
+        # Camera observations are never used by low-dim policies (videos render on demand); `ignore_done` because the
         # episode limit is the task's, enforced by VecEnv. `hard_reset=False` keeps the compiled model between
         # episodes: a fresh model costs ~0.25 s per reset here, more than a whole successful Lift episode. The
         # model is then built once, so what robosuite randomises at build time (Lift's cube size, 2.0-2.2 cm) is
         # drawn from a fixed build seed: every env instance is the same and any episode replays exactly.
-        kwargs.update(has_renderer=False, has_offscreen_renderer=False, use_camera_obs=False, use_object_obs=True,
+        kwargs.update(has_renderer=False, has_offscreen_renderer=render, use_camera_obs=False, use_object_obs=True,
                       ignore_done=True, hard_reset=False, seed=0)
         for unused in ("camera_depths", "camera_heights", "camera_widths", "camera_names", "render_camera"):
             kwargs.pop(unused, None)
         return robosuite.make(env_args["env_name"], robots=robots, **kwargs)
 
 
+class SimulationUnstable(RuntimeError):
+    """MuJoCo found a non-finite or huge position, velocity or acceleration and reset the simulation to its initial
+    state. It only warns and robosuite goes on, so without this the episode would continue from the reset state;
+    raising makes it a simulator fault that ends the episode (`ogpo/envs/vector.py`), as dm_control's PhysicsError."""
+
+
+_INSTABILITY_WARNINGS = ("mjWARN_BADQPOS", "mjWARN_BADQVEL", "mjWARN_BADQACC")
+
+
 class RobomimicEnv(gymnasium.Env):
     """A robosuite env in the task convention: flat float32 low-dim observation, -1/0 reward, end at success."""
 
-    def __init__(self, env_args: dict, spec: _Spec):
+    def __init__(self, env_args: dict, spec: _Spec, render: bool = False):
         self.env_args, self.spec_ = env_args, spec
-        self.sim_env = make_robosuite_env(env_args)
+        self.sim_env = make_robosuite_env(env_args, render)
         self.keys = [key for key, _ in obs_keys(spec.num_robots)] + ["object-state"]
         obs_dim = sum(dim for _, dim in obs_keys(spec.num_robots)) + spec.object_dim
         low, high = self.sim_env.action_spec
@@ -152,10 +165,26 @@ class RobomimicEnv(gymnasium.Env):
         obs = self.sim_env.reset()
         return self._flatten(obs), {"success": False}
 
+    def _instabilities(self) -> list[int]:
+        import mujoco
+
+        warnings_ = self.sim_env.sim.data._data.warning
+        return [int(warnings_[getattr(mujoco.mjtWarning, name)].number) for name in _INSTABILITY_WARNINGS]
+
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        before = self._instabilities()
         obs, _, _, _ = self.sim_env.step(np.asarray(action, dtype=np.float64))
+        after = self._instabilities()
+        if after != before:
+            raised = [name for name, b, a in zip(_INSTABILITY_WARNINGS, before, after) if a > b]
+            raise SimulationUnstable(f"MuJoCo reset the unstable simulation ({', '.join(raised)})")
         success = bool(self.sim_env._check_success())
         return self._flatten(obs), 0.0 if success else -1.0, success, False, {"success": success}
+
+    def render(self) -> np.ndarray:
+        """The video camera's RGB frame [H, W, 3] uint8 (MuJoCo renders bottom-up)."""
+        frame = self.sim_env.sim.render(RENDER_SIZE, RENDER_SIZE, camera_name=self.spec_.video_camera)
+        return np.ascontiguousarray(frame[::-1])
 
     def sim_state(self) -> np.ndarray:
         """MuJoCo's flattened state, what robomimic files store as `states`."""
@@ -172,7 +201,8 @@ def _task_from_env_meta(task: Task, env_args: dict) -> Task:
             f"the demonstration file was recorded in {env_args.get('env_name')!r} (env type {env_args.get('type')}), "
             f"but task {task.name!r} is robosuite {spec.env_name!r}; pass `--train.task` for that file's task"
         )
-    return replace(task, make_env=functools.partial(RobomimicEnv, env_args, spec))
+    return replace(task, make_env=functools.partial(RobomimicEnv, env_args, spec),
+                   make_render_env=functools.partial(RobomimicEnv, env_args, spec, render=True))
 
 
 def _scripted_demos(name: str, num_episodes: int, seed: int):
@@ -190,6 +220,7 @@ for _name, _spec in _TASKS.items():
         act_dim=7 * _spec.num_robots,
         max_episode_steps=_spec.max_episode_steps,
         make_env=functools.partial(RobomimicEnv, default_env_args(_name), _spec),
+        make_render_env=functools.partial(RobomimicEnv, default_env_args(_name), _spec, render=True),
         reward=f"-1 per step until {_spec.goal}, 0 on the success step (+ train.success_bonus, 5 by default), which ends "
                "the episode",
         demo_source=(

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import Task, episode_seed, register
+from ogpo.envs.registry import RENDER_SIZE, Task, episode_seed, register
 
 MODES = np.array([[-0.6, 0.0], [0.6, 0.0]])
 MODE_WIDTH, CORRIDOR_VALUE, CORRIDOR_WIDTH = 0.15, 0.7, 0.1
@@ -69,6 +69,17 @@ class PointMazeEnv(gym.Env):
 
     observation_space = gym.spaces.Box(-2.0, 2.0, (4,), np.float32)
     action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    metadata = {"render_modes": ["rgb_array"]}
+
+    def render(self) -> np.ndarray:
+        """Top view [RENDER_SIZE, RENDER_SIZE, 3] uint8: the wall (grey), the goal disc (green), the point (blue)."""
+        pixels = (np.arange(RENDER_SIZE) + 0.5) / RENDER_SIZE * 2 - 1
+        x, y = np.meshgrid(pixels, -pixels)  # image rows run top (y = 1) to bottom
+        frame = np.full((RENDER_SIZE, RENDER_SIZE, 3), 255, np.uint8)
+        frame[(np.abs(y - WALL_Y) < 0.02) & (x <= WALL_X_END)] = (120, 120, 120)
+        frame[np.hypot(x - GOAL[0], y - GOAL[1]) < GOAL_RADIUS] = (90, 190, 90)
+        frame[np.hypot(x - self.pos[0], y - self.pos[1]) < 0.04] = (40, 80, 220)
+        return frame
 
     def _obs(self) -> np.ndarray:
         return np.concatenate([self.pos, GOAL - self.pos]).astype(np.float32)
@@ -140,6 +151,7 @@ register(Task(
 
 register(Task(
     name="toy-pointmaze", suite="toy", obs_dim=4, act_dim=2, max_episode_steps=100, make_env=PointMazeEnv,
+    make_render_env=PointMazeEnv,
     reward="-1 per step until the goal disc is reached, episode ends at success",
     demo_source="scripted waypoint expert with action noise", expert=pointmaze_expert,
     defaults={preset: {**_TOY_NETS, "pretrain.max_steps": 3000, "pretrain.eval_every": 250,

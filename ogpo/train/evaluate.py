@@ -22,6 +22,7 @@ from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import GenerativePolicy, make_policy
 from ogpo.train.checkpoint import load_checkpoint
+from ogpo.video import VideoRequest
 
 
 def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
@@ -62,13 +63,17 @@ class ValueProbe:
 @torch.no_grad()
 def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Normalizer, episodes: int, num_envs: int,
              seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None,
-             probe: ValueProbe | None = None) -> dict[str, float]:
+             probe: ValueProbe | None = None, video: VideoRequest | None = None) -> dict[str, float]:
     """`policy` is anything with `sample(obs, mode, generator)` and `horizon`: a GCP, or an Algorithm that acts
     with more than its GCP. Pass `envs` (from `make_eval_envs`) to reuse simulators; they are reset to the same
-    seeds. With `probe`, every executed chunk is also scored for the Q-vs-Monte-Carlo diagnostic."""
+    seeds. With `probe`, every executed chunk is also scored for the Q-vs-Monte-Carlo diagnostic; with `video`
+    (and render envs), the first episodes are filmed."""
     owned = envs is None
-    envs = envs or make_eval_envs(task, episodes, num_envs, seed)
+    envs = envs or make_eval_envs(task, episodes, num_envs, seed, render=video is not None)
     num_envs = envs.num_envs
+    if video is not None and not envs.renders:
+        raise OGPOError("a video evaluation needs render envs: make_eval_envs(..., render=True)")
+    envs.film_episodes = video.episodes if video is not None else 0
     envs.rewind()
     quota = np.full(num_envs, episodes // num_envs) + (np.arange(num_envs) < episodes % num_envs)
     envs.start(quota)
@@ -97,19 +102,25 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
             returns = discounted_returns_to_go(np.asarray(rewards[env]), probe.gamma)
             probe.pairs += [(q, float(returns[start])) for q, start in decisions[env]]
             decisions[env], rewards[env] = [], []
+    envs.film_episodes = 0
     if owned:
         envs.close()
+    if video is not None:
+        video.save([(r.episode_index * num_envs + r.env_index, r.success, r.length, r.frames) for r in records
+                    if r.frames is not None])
     return {
         "eval/success_rate": float(np.mean([r.success for r in records])),
         "eval/episodes": len(records),
         "eval/return": float(np.mean([r.ret for r in records])),
         "eval/length": float(np.mean([r.length for r in records])),
+        "eval/env_faults": sum(r.fault is not None for r in records),
         **(probe.summary() if probe is not None else {}),
     }
 
 
-def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers: int = -1) -> VecEnv:
-    return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers)
+def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers: int = -1, fault_limit: int = 10,
+                   fault_window: int = 100, render: bool = False) -> VecEnv:
+    return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers, fault_limit, fault_window, render)
 
 
 def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy | Algorithm, Normalizer, dict]:

@@ -11,7 +11,6 @@ resumed run continues exactly as an uninterrupted one (same env seeds, RNG, buff
 
 from __future__ import annotations
 
-import random
 import sys
 import time
 from collections import defaultdict
@@ -36,7 +35,8 @@ from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs, with_success_bonus
 from ogpo.critics import aggregate
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
-from ogpo.utils import StopSignals, seed_everything, task_metadata
+from ogpo.utils import StopSignals, rng_state, seed_everything, set_rng_state, task_metadata
+from ogpo.video import VideoRequest, prepare_rendering
 
 
 @dataclass
@@ -49,27 +49,9 @@ class LoopState:
     episodes: int = 0
     time_s: float = 0.0
     last_eval_steps: int = -1
+    next_video: int = 0
     complete: bool = False
     window: dict = field(default_factory=lambda: {"episodes": 0, "successes": 0, "return": 0.0})
-
-
-def _rng_state() -> tuple[dict, dict]:
-    tensors = {"torch": torch.get_rng_state()}
-    if torch.cuda.is_available():
-        tensors["cuda"] = torch.cuda.get_rng_state()
-    np_state = np.random.get_state()
-    py_state = random.getstate()
-    return tensors, {"numpy": [np_state[0], np_state[1].tolist(), *np_state[2:]], "python": [py_state[0], list(py_state[1]), py_state[2]]}
-
-
-def _set_rng_state(tensors: dict, meta: dict) -> None:
-    torch.set_rng_state(tensors["torch"])
-    if "cuda" in tensors and torch.cuda.is_available():
-        torch.cuda.set_rng_state(tensors["cuda"])
-    name, keys, *rest = meta["numpy"]
-    np.random.set_state((name, np.asarray(keys, dtype=np.uint32), *rest))
-    version, internal, gauss = meta["python"]
-    random.setstate((version, tuple(internal), gauss))
 
 
 def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, device: torch.device,
@@ -86,6 +68,8 @@ def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, d
                    torch.as_tensor(chunk.truncated[j, rows], device=device),
                    normalizer.obs(chunk.next_obs[j, rows], device),
                    torch.as_tensor(chunk.success[j, rows], device=device))
+    if chunk.faulted:
+        replay.close_episodes(torch.as_tensor(chunk.faulted, device=device))
 
 
 def demo_rewards(demos: DemoSet, success_bonus: float) -> np.ndarray:
@@ -134,6 +118,9 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         if init_checkpoint is None:
             raise OGPOError("fine-tuning needs a BC checkpoint: pass --policy RUN_DIR (from `ogpo pretrain`) or --resume")
         init_meta, init_states = load_checkpoint(init_checkpoint, groups=("policy",))
+        if init_meta["kind"] == "bc-stopped":
+            raise OGPOError(f"the BC run {init_checkpoint} was stopped before clip-BC finished (at BC step "
+                            f"{init_meta['loop']['done']}); finish it with `ogpo pretrain --resume {init_checkpoint}`")
         if init_meta["task"]["name"] != t.task:
             raise OGPOError(f"the BC checkpoint {init_checkpoint} was trained on {init_meta['task']['name']!r}, "
                             f"not {t.task!r}; pass --task {init_meta['task']['name']} or a matching checkpoint")
@@ -159,14 +146,16 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             raise OGPOError(f"{t.algo} pretrains its critic offline on the demonstrations, but none were given (pass "
                             f"--demos; default: the BC run's own demonstration file)")
         demos.check_matches(task.obs_dim, task.act_dim, task.name)
-    envs = VecEnv(task, t.num_envs, t.seed, t.env_workers)
+    if t.video_every > 0:
+        prepare_rendering(task)  # before this process imports the simulator and before env workers spawn
+    envs = VecEnv(task, t.num_envs, t.seed, t.env_workers, t.env_fault_limit, t.env_fault_window)
     state = LoopState(next_eval=0, next_checkpoint=t.checkpoint_every, next_log=t.log_every)
     if resume:
         algo.load_state_dict({**states["algo"], **{k: states[k] for k in algo.modules()}})
         replay.load_state_dict(states["buffer"])
         envs.load_state_dict(meta["envs"])
         state = LoopState(**meta["loop"])
-        _set_rng_state(states["rng"], meta["rng"])
+        set_rng_state(states["rng"], meta["rng"])
     elif t.demos_in_buffer:
         if demos is None:
             raise OGPOError("train.demos_in_buffer is set but no demonstrations were given (pass --demos)")
@@ -177,7 +166,8 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                  "task": task_metadata(task),
                  "acting_policy": acting_policy_name(algo)}
 
-    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers)
+    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers, t.env_fault_limit,
+                               t.env_fault_window, render=t.video_every > 0)
 
     def run_eval() -> dict:
         probe = None
@@ -185,8 +175,13 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             how = cfg.critic.target_aggregation
             probe = ValueProbe(lambda obs, chunks: aggregate(algo.critic_target(obs, chunks), how),
                                cfg.critic.discount, t.success_bonus)
+        video = None
+        if t.video_every > 0 and state.env_steps >= state.next_video:  # film this evaluation's first episodes
+            video = VideoRequest(run.path / "videos" / str(state.env_steps), t.video_episodes,
+                                 (run.writer, "video/eval", state.env_steps))
+            state.next_video = state.env_steps + t.video_every
         result = evaluate(task, algo.evaluation_policy(), normalizer, t.eval_episodes, t.eval_envs, t.seed + 1,
-                          t.eval_mode, device, eval_envs, probe)
+                          t.eval_mode, device, eval_envs, probe, video)
         if probe is not None:
             write_q_vs_mc(run.path, state.env_steps, probe.pairs)
         if t.eval_acting and algo.acts_with_policy_target:  # the rollout rule itself (best-of-N SDE chunks)
@@ -196,7 +191,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
 
     def checkpoint() -> None:
-        rng_tensors, rng_meta = _rng_state()
+        rng_tensors, rng_meta = rng_state()
         algo_state = algo.state_dict()
         groups = {**{k: algo_state.pop(k) for k in algo.modules()}, "algo": algo_state, "buffer": replay.state_dict(),
                   "rng": rng_tensors}
@@ -224,7 +219,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         if w["episodes"]:
             values.update({"train/success_rate": w["successes"] / w["episodes"], "train/return": w["return"] / w["episodes"]})
         values.update({"train/episodes": state.episodes, "train/updates": algo.critic_updates,
-                       "train/success_buffer": replay.num_successful})
+                       "train/success_buffer": replay.num_successful, "train/env_faults": envs.faults})
         run.log("online", state.env_steps, values, time_offset=state.time_s)
         sums, counts = defaultdict(float), defaultdict(int)
         state.window = {"episodes": 0, "successes": 0, "return": 0.0}

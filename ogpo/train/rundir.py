@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -86,9 +87,12 @@ class RunDir:
         """Append a metric row (flushed at once) and mirror its numbers to TensorBoard at `step` (default env_steps)."""
         row = {"phase": phase, "env_steps": int(env_steps), "time_s": round(time_offset + time.time() - self._start, 3)}
         row.update({k: (to_float(v) if not isinstance(v, (str, bool)) else v) for k, v in values.items()})
-        with self.metrics_path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-            f.flush()
+        try:
+            append_whole(self.metrics_path, (json.dumps(row) + "\n").encode())
+        except OSError as err:
+            raise OGPOError(f"writing a metric row to {self.metrics_path} failed ({err.strerror or err}); the rows "
+                            f"before it and the last checkpoint are intact. Free space under {self.path}, then "
+                            f"resume the run (--resume {self.path})") from err
         self.num_rows += 1
         scalars = {f"{phase}/{key}": value for key, value in row.items()
                    if key not in ("phase", "env_steps", "time_s") and isinstance(value, float) and math.isfinite(value)}
@@ -108,6 +112,19 @@ class RunDir:
         if self._tracker is not None:
             self._tracker.finish()
             self._tracker = None
+
+
+def append_whole(path: Path, data: bytes) -> None:
+    """Append `data` to `path` entirely or not at all: a failed or short write (a full disk) is cut off again, so
+    the file never ends in half a row."""
+    with open(path, "ab", buffering=0) as f:
+        size = f.tell()
+        try:
+            if f.write(data) != len(data):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+        except OSError:
+            f.truncate(size)
+            raise
 
 
 def wandb_mode() -> str:
