@@ -258,7 +258,15 @@ class BPTTConfig:
 @dataclass
 class QCConfig:
     best_of_n: int = 32
-    """Samples per state ranked by Q for acting and for TD targets."""
+    """Samples per state ranked by Q for acting and for TD targets (QC's scripts: 32; square 8)."""
+    candidate_mode: str = "ode"
+    """How the BC actor samples those candidates: ode (QC's code, from fresh noise) or sde."""
+    clone: str = "replay"
+    """What the BC actor clones: replay (all data, the QC paper) or success (the success buffer once ready, else replay; the authors' square)."""
+    critic_pretrain_steps: int = -1
+    """TD steps of the critic on the demonstrations before going online (QC's code trains it during BC): -1 as many as the BC start took, 0 none."""
+    evaluate: str = "bc"
+    """What eval/* scores: bc (the plain ODE of the BC flow, as QC's code logs) or best_of_n (as it acts; eval_acting/* always does)."""
 
 
 @dataclass
@@ -291,6 +299,16 @@ class EXPOConfig:
     """SAC target entropy per action-chunk dimension, of the unscaled tanh edit (RLPD/EXPO: -1/2)."""
     num_min_qs: int = 2
     """Acting and TD targets rank by the min over this many random target heads (EXPO: 2 of 10); 0: all heads by critic.target_aggregation."""
+    edit_heads: int = 2
+    """The edit policy maximises the min over this many random online heads (EXPO's code: 2); 0: all heads by critic.target_aggregation."""
+    edit_inputs: str = "base_samples"
+    """Base chunks the edit policy trains on: base_samples (the EMA base policy's samples at replay states, EXPO's code) or replay (replay chunks)."""
+    entropy_of: str = "scaled"
+    """Log-probs the temperature targets: scaled (of the edit beta*tanh(u), EXPO's code) or unit (of tanh(u), a target within reach)."""
+    evaluate: str = "base"
+    """What eval/* scores: base (the EMA base GCP alone, as EXPO's code logs) or full (as it acts; eval_acting/* always does)."""
+    chunk_discount: str = "per_step"
+    """A chunk's bootstrap discount: per_step (gamma^H, as its H-step reward sum needs) or per_chunk (gamma once, EXPO's code)."""
 
 
 @dataclass
@@ -421,9 +439,14 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
     "fpo": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
     "bptt": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
     # Off-policy baselines on the plain replay buffer (no success-buffer BC or critic batches); see algos/qc.py etc.
-    "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    # QC and EXPO at their code's optimiser settings: constant Adam at 3e-4 (QC: one Adam over critic and actor, the
+    # same per-parameter update as two), target critics at tau 0.005.
+    "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
+           "critic.weight_decay": 0.0, "actor.lr": 3e-4, "actor.lr_end": 3e-4, "actor.lr_warmup": 0},
     "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
-    "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
+             "critic.weight_decay": 1e-5, "actor.tau": 0.005, "actor.lr": 3e-4, "actor.lr_end": 3e-4,
+             "actor.lr_warmup": 0, "train.actor_update_every": 1},
     # On-policy DPPO: no replay learning or success BC; update is called at least once per chunk from the first
     # step (it returns {} until its rollout is full), so the loop's warm-up and UTD credit must not hold it back.
     "dppo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "train.utd": 1.0, "train.warmup_env_steps": 0},
@@ -439,6 +462,16 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
              "calql.critic_pretrain_steps": 2000},
 }
 
+# The same methods' settings that differ by preset: `paper` runs their code's values, `cpu` scales what CPU cost forces
+# (README "Methods"). Applied after ALGO_PRESETS; a task's `algo_defaults` (its launch script's values) come after.
+ALGO_PRESET_SCALES: dict[str, dict[str, dict[str, Any]]] = {
+    # QC's code trains its critic by TD during its whole BC phase; on CPU 2000 TD steps on the demonstrations.
+    "qc": {"paper": {}, "cpu": {"qc.critic_pretrain_steps": 2000}},
+    # EXPO's code: 4 full updates (critic, edit, temperature, base BC) per env step, 20 on square; one on CPU. Its
+    # per-chunk discount is a slip (H-step rewards need gamma^H): the paper preset keeps it to reproduce EXPO's numbers.
+    "expo": {"paper": {"train.utd": 4.0, "expo.chunk_discount": "per_chunk"}, "cpu": {"train.utd": 1.0}},
+}
+
 CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
@@ -448,6 +481,9 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),
     "fpo.sample_mode": ("ode", "sde"), "bptt.mode": ("ode", "sde"), "bptt.critic": ("online", "target"),
+    "qc.candidate_mode": ("ode", "sde"), "qc.clone": ("replay", "success"), "qc.evaluate": ("bc", "best_of_n"),
+    "expo.edit_inputs": ("base_samples", "replay"), "expo.entropy_of": ("scaled", "unit"),
+    "expo.evaluate": ("base", "full"), "expo.chunk_discount": ("per_step", "per_chunk"),
 }
 
 
@@ -486,7 +522,8 @@ def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
 
 def build_config(preset: str = "cpu", task: str | None = None, algo: str | None = None,
                  overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Defaults -> preset -> task defaults for that preset -> algorithm switches -> explicit overrides."""
+    """Defaults -> preset -> task defaults for that preset -> algorithm switches (ALGO_PRESETS, then the preset's
+    ALGO_PRESET_SCALES) -> the task's defaults for that algorithm and preset -> explicit overrides."""
     from ogpo.envs.registry import get_task
 
     if preset not in PRESETS:
@@ -500,6 +537,8 @@ def build_config(preset: str = "cpu", task: str | None = None, algo: str | None 
     if cfg.train.algo not in ALGO_PRESETS:
         raise OGPOError(f"unknown algorithm {cfg.train.algo!r}; choose one of {', '.join(ALGO_PRESETS)} (see `ogpo algos`)")
     apply_overrides(cfg, ALGO_PRESETS[cfg.train.algo])
+    apply_overrides(cfg, ALGO_PRESET_SCALES.get(cfg.train.algo, {}).get(preset, {}))
+    apply_overrides(cfg, get_task(cfg.train.task).algo_defaults.get(cfg.train.algo, {}).get(preset, {}))
     return apply_overrides(cfg, overrides)
 
 

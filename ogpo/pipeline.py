@@ -108,7 +108,7 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
              progress: bool = True) -> dict:
     """Fine-tune BC checkpoint `policy` online, or `resume` a run (from `checkpoint`, default its newest intact
     one, under the run's own config)."""
-    from ogpo.algos import ALGORITHMS
+    from ogpo.algos import pretrains_critic_offline
     from ogpo.train.online import finetune as train_online
 
     if resume:
@@ -122,7 +122,7 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
     path = _run_dir(run_dir, f"{cfg.train.task}-{cfg.train.algo}")
     # Demonstrations are read when they go into the replay buffer, or when the method pretrains its critic offline
     # on them (calql, wsrl); by default the BC run's own demonstration file.
-    offline_critic = getattr(ALGORITHMS[cfg.train.algo].cls, "offline_critic_pretraining", False)
+    offline_critic = pretrains_critic_offline(cfg)
     demoset = None
     if cfg.train.demos_in_buffer or offline_critic:
         from ogpo.data import read_demos

@@ -27,7 +27,7 @@ from typing import Any
 from tqdm import tqdm
 
 from ogpo import Interrupted, OGPOError
-from ogpo.algos import ALGORITHMS
+from ogpo.algos import ALGORITHMS, pretrains_critic_offline
 from ogpo.pipeline import DEMO_SEED_OFFSET, generate_demos
 from ogpo.config import RunConfig, apply_overrides, build_config
 from ogpo.data import read_demos
@@ -206,8 +206,8 @@ def typed(cfg: RunConfig, overrides: dict) -> dict:
 
 
 def needs_demos(cfg: RunConfig) -> bool:
-    """Demonstrations go into the replay buffer, or the method pretrains its critic offline on them (calql, wsrl)."""
-    return cfg.train.demos_in_buffer or getattr(ALGORITHMS[cfg.train.algo].cls, "offline_critic_pretraining", False)
+    """Demonstrations go into the replay buffer, or the method pretrains its critic offline on them (calql, wsrl, qc)."""
+    return cfg.train.demos_in_buffer or pretrains_critic_offline(cfg)
 
 
 def bc_demos(cfg: RunConfig, bc_path: Path) -> DemoSet | None:

@@ -53,9 +53,23 @@ def test_registered_with_presets_and_the_papers_verdict():
     for name in BASELINES:
         info = ALGORITHMS[name]
         assert verdicts[name] in info.description and info.policies == ("flow", "diffusion")
-        assert ALGO_PRESETS[name] == {"actor.bc_weight": 0.0, "actor.critic_on_success": False}
+        assert ALGO_PRESETS[name].items() >= {"actor.bc_weight": 0.0, "actor.critic_on_success": False}.items()
         cfg = build_config("cpu", task="toy-bimodal", algo=name)
         assert cfg.actor.bc_weight == 0.0 and not cfg.actor.critic_on_success
+    # QC and EXPO run their code's constant Adam at 3e-4 and tau 0.005; EXPO's updates are full ones.
+    for name in ("qc", "expo"):
+        for preset in ("cpu", "paper"):
+            cfg = build_config(preset, task="lift", algo=name)
+            assert (cfg.actor.lr, cfg.actor.lr_end, cfg.actor.lr_warmup, cfg.critic.lr, cfg.critic.tau) == \
+                (3e-4, 3e-4, 0, 3e-4, 0.005)
+    paper, cpu = (build_config(p, task="lift", algo="expo") for p in ("paper", "cpu"))
+    assert (paper.train.utd, paper.train.actor_update_every, paper.expo.chunk_discount) == (20.0, 1, "per_chunk")
+    assert (cpu.train.utd, cpu.train.actor_update_every, cpu.expo.chunk_discount) == (1.0, 1, "per_step")
+    assert build_config("paper", task="transport", algo="expo").train.utd == 4.0
+    square_qc, hang_qc = (build_config("paper", task=t, algo="qc") for t in ("square", "tool_hang"))
+    assert (square_qc.qc.best_of_n, square_qc.qc.clone, square_qc.critic.tau) == (8, "success", 0.005)
+    assert (hang_qc.qc.best_of_n, hang_qc.qc.clone, hang_qc.critic.tau, hang_qc.critic.num_layers) == (32, "replay", 0.05, 5)
+    assert build_config("paper", task="lift", algo="ogpo+").critic.tau == 0.05  # a method's task values stay its own
 
 
 @pytest.mark.parametrize("name", BASELINES)
@@ -97,11 +111,12 @@ def test_diffusion_policy_runs(name):
 
 
 @pytest.mark.parametrize("name,key,value", [
-    ("qc", "qc.best_of_n", 1),
+    ("qc", "qc.best_of_n", 1), ("qc", "qc.candidate_mode", "sde"), ("qc", "qc.clone", "success"),
     ("dsrl", "dsrl.noise_action_scale", 0.3), ("dsrl", "dsrl.sac_lr", 3e-3), ("dsrl", "dsrl.init_temperature", 0.1),
     ("dsrl", "dsrl.target_entropy", 5.0), ("dsrl", "dsrl.num_min_qs", 0), ("dsrl", "dsrl.backup_entropy", False),
     ("expo", "expo.edit_scale", 0.5), ("expo", "expo.num_samples", 1), ("expo", "expo.sac_lr", 3e-3),
     ("expo", "expo.init_temperature", 0.1), ("expo", "expo.target_entropy", 5.0), ("expo", "expo.num_min_qs", 0),
+    ("expo", "expo.edit_heads", 0), ("expo", "expo.edit_inputs", "replay"), ("expo", "expo.entropy_of", "unit"),
 ])
 def test_every_option_changes_behaviour(name, key, value):
     runs = []
@@ -157,7 +172,8 @@ def test_qc_acts_by_best_of_n_under_the_online_critic():
     obs = torch.randn(5, 1)
     actions = algo.act(obs, "sde", torch.Generator().manual_seed(3))
     n = algo.cfg.qc.best_of_n
-    candidates = algo.policy.sample_chain(obs, n, "sde", torch.Generator().manual_seed(3), with_log_prob=False).actions
+    # ODE candidates from fresh noise whatever the acting mode (qc.candidate_mode, QC's code)
+    candidates = algo.policy.sample_chain(obs, n, "ode", torch.Generator().manual_seed(3), with_log_prob=False).actions
     for b in range(5):
         with torch.no_grad():
             scores = [algo.critic(obs[b:b + 1], candidates[b, j:j + 1]).mean().item() for j in range(n)]  # mean agg
@@ -176,7 +192,7 @@ def test_qc_td_target_evaluates_the_best_of_n_next_chunk_on_the_target_critic():
     torch.manual_seed(9)
     q, how = algo.target_next_q(next_obs)
     torch.manual_seed(9)
-    best = algo.best_of_n(next_obs, algo.cfg.critic.target_sample_mode, algo.critic)
+    best = algo.best_of_n(next_obs, algo.critic)
     with torch.no_grad():
         assert torch.equal(q, algo.critic_target(next_obs, best)) and how == algo.cfg.critic.target_aggregation
 
@@ -334,7 +350,7 @@ def test_expo_td_target_bootstraps_the_selected_next_chunk():
     q, how = algo.target_next_q(next_obs)
     torch.manual_seed(8)
     with torch.no_grad():
-        best = algo.select(next_obs, algo.candidates(algo.policy, next_obs, algo.cfg.critic.target_sample_mode))
+        best = algo.select(next_obs, algo.candidates(algo.policy_target, next_obs, algo.cfg.critic.target_sample_mode))
         expected, _ = select_heads(algo.critic_target(next_obs, best), 2, "mean")
     assert torch.equal(q, expected) and how == "min"
 
@@ -348,7 +364,7 @@ LOOP_SMALL = {"pretrain.max_steps": 100, "pretrain.eval_every": 100, "pretrain.e
               "train.eval_every": 96, "train.eval_episodes": 8, "train.eval_envs": 4, "train.log_every": 48,
               "train.num_envs": 8, "train.env_workers": 0, "policy.hidden_dim": 32, "policy.num_layers": 2,
               "critic.hidden_dim": 32, "critic.num_layers": 2, "actor.num_states": 8, "critic.batch_size": 32,
-              "actor.bc_batch_size": 16, "qc.best_of_n": 8, "expo.num_samples": 4}
+              "actor.bc_batch_size": 16, "qc.best_of_n": 8, "expo.num_samples": 4, "qc.critic_pretrain_steps": 0}
 
 
 @pytest.fixture(scope="module")
@@ -373,12 +389,13 @@ def test_online_loop_resumes_exactly(name, tmp_path, bimodal_bc):
     assert_groups_equal(a, b, [*algo.modules(), "algo"])
 
 
-@pytest.mark.parametrize("name", BASELINES)
-def test_evaluation_acts_as_the_method_acts(name, tmp_path, bimodal_bc):
+@pytest.mark.parametrize("name,switch", [("dsrl", {}), ("qc", {"qc.evaluate": "best_of_n"}),
+                                         ("expo", {"expo.evaluate": "full"})])
+def test_evaluation_acts_as_the_method_acts(name, switch, tmp_path, bimodal_bc):
     # Best-of-N, noise and edit policies are part of acting: checkpoints are evaluated through the algorithm.
     from ogpo.train.evaluate import load_acting_policy
 
-    cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**LOOP_SMALL, "train.env_steps": 96})
+    cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**LOOP_SMALL, "train.env_steps": 96, **switch})
     finetune(cfg, tmp_path, init_checkpoint=bimodal_bc, progress=False)
     acting, _, meta = load_acting_policy(tmp_path)
     assert meta["acting_policy"] == "algorithm" and type(acting).__name__ == type(make_algorithm(
@@ -390,3 +407,71 @@ def test_evaluation_acts_as_the_method_acts(name, tmp_path, bimodal_bc):
     obs = torch.randn(16, 1)
     expected = reference.act(obs, "ode", torch.Generator().manual_seed(3))
     torch.testing.assert_close(acting.sample(obs, "ode", torch.Generator().manual_seed(3)), expected)
+
+
+@pytest.mark.parametrize("name,evaluated", [("qc", "policy"), ("expo", "policy_target")])
+def test_qc_and_expo_are_scored_as_their_code_logs_and_their_acting_rule_too(name, evaluated, tmp_path, bimodal_bc):
+    # QC's code logs the plain ODE of its BC flow, EXPO's the EMA base alone; eval_acting/* scores how they act.
+    import json
+
+    cfg = build_config("cpu", task="toy-bimodal", algo=name,
+                       overrides={**LOOP_SMALL, "train.env_steps": 96, "train.eval_acting": True})
+    finetune(cfg, tmp_path, init_checkpoint=bimodal_bc, progress=False)
+    meta = json.loads(sorted((tmp_path / "checkpoints").glob("*/meta.json"))[-1].read_text())
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    evals = [r for r in rows if "eval/success_rate" in r and r["phase"] == "online"]
+    assert meta["acting_policy"] == evaluated and all("eval_acting/success_rate" in r for r in evals)
+
+
+def test_qc_trains_its_critic_on_the_demonstrations_before_going_online(tmp_path, bimodal_bc):
+    import json
+
+    cfg = build_config("cpu", task="toy-bimodal", algo="qc",
+                       overrides={**LOOP_SMALL, "train.env_steps": 96, "qc.critic_pretrain_steps": 40})
+    with pytest.raises(Exception, match="pretrains its critic offline on the demonstrations"):
+        finetune(cfg, tmp_path / "no-demos", init_checkpoint=bimodal_bc, progress=False)
+    finetune(cfg, tmp_path / "run", init_checkpoint=bimodal_bc, demos=get_task("toy-bimodal").expert(50, 1),
+             progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    pretraining = [r for r in rows if r["phase"] == "critic_pretrain"]
+    assert pretraining[-1]["critic_pretrain/step"] == 40 and rows.index(pretraining[-1]) < next(
+        i for i, r in enumerate(rows) if r["phase"] == "online")
+    # -1: as many TD steps as the BC start took (QC's code trains the critic during its whole BC phase)
+    algo = tiny_algo("qc", **{"qc.critic_pretrain_steps": -1})
+    assert algo.critic_pretrain_steps == -1
+
+
+def test_expo_temperature_targets_the_scaled_or_the_unit_edit():
+    # With beta 0.05 the scaled edit's entropy sits 3 nats per dimension below the unit one, under the -D/2 target:
+    # EXPO's code raises alpha; on the unit edit the same target is met and alpha falls.
+    replay = filled_replay(24, capacity=64, random_ends=True)
+    alphas = {}
+    for entropy_of in ("scaled", "unit"):
+        algo = tiny_algo("expo", **{"expo.entropy_of": entropy_of, "expo.edit_scale": 0.05})
+        for _ in range(5):
+            algo.update_actor(replay)
+        alphas[entropy_of] = algo.edit_policy.alpha.item()
+    assert alphas["scaled"] > 1.0 > alphas["unit"]
+
+
+def test_expo_per_chunk_discount_bootstraps_with_gamma_once():
+    chunked = {"policy.horizon": 4}  # toy-bimodal's H = 1 would make gamma^H and gamma the same
+    algo = tiny_algo("expo", **chunked, **{"expo.chunk_discount": "per_chunk"})
+    gamma = algo.cfg.critic.discount
+    batch = filled_replay(24, capacity=64, random_ends=True).sample(64, 4, gamma)
+    full = (batch.length == 4) & (batch.bootstrap > 0)
+    assert full.any() and torch.allclose(batch.bootstrap[full], torch.tensor(gamma ** 4))
+    assert torch.equal(algo.bootstrap(batch), gamma * (batch.bootstrap > 0).float())
+    assert torch.equal(tiny_algo("expo", **chunked).bootstrap(batch), batch.bootstrap)
+
+
+def test_dsrl_noise_beyond_one_is_not_a_dead_zone():
+    # ODE steps are not clamped (policy.clip_ode false): a noise beyond 1 stays distinct along the chain instead of
+    # being clamped to 1 at the first step, so DSRL's noise actions in (1, 1.5] do not collapse onto one chunk.
+    algo = tiny_algo("dsrl")
+    assert not algo.cfg.policy.clip_ode and algo.cfg.dsrl.noise_action_scale == 1.5
+    obs = torch.zeros(64, 1)
+    for clip_ode, beyond in ((False, True), (True, False)):
+        policy = tiny_algo("dsrl", **{"policy.clip_ode": clip_ode}).policy
+        chain = policy.sample_chain(obs, 8, "ode", torch.Generator().manual_seed(0), with_log_prob=False)
+        assert bool((chain.latents[:, :, 1:-1].abs() > 1).any()) is beyond

@@ -30,12 +30,20 @@ Measured at the authors' recipe (best-of-N 8 acting, extra success-buffer critic
 Documented expectations that do NOT hold at any
 budget affordable here (marked xfail(strict=True), so a change that makes them pass is noticed):
 - bptt -> 0.0 / -100 (the paper expects BPTT to fail);
-- qc -> 0.0 / -100 and expo -> 0.0 / -100: both act by argmax of Q over samples of a base policy that is cloned
-  from their own replay. The critic starts optimistic (Q = 0 under a -1-per-step reward, reaching the true
-  values only after thousands of updates), so QC's argmax steers into the bottom-right corner (traced; EXPO's
-  rollouts were not), which no demo visits, and the base policy then clones those rollouts. With 12k env steps (3x) QC recovered to 0.97 in one
-  run (threads 1 throughout) and stayed at 0.0 in another (BC trained with 2 threads): the outcome is chaotic
-  in float rounding, so the test keeps the 4k budget. EXPO stayed at 0.0 at 12k; also at `train.utd 1`.
+- qc -> 0.0 and expo -> 0.06, at the authors' settings (README "The baselines as the authors ran them"),
+  measured with their acting rule logged too (`train.eval_acting`, 8 episodes per evaluation, BC ODE 0.375):
+  - QC: its critic is pretrained by TD on the demonstrations (2000 steps; 10,000 measured too). Those are
+    expert trajectories that all succeed, so the critic learns expert values (Q -14 at the start states
+    against the BC policy's Monte-Carlo return of -36) and has no data on bad actions. Its best-of-N rule then
+    picks, among the BC flow's samples, the ones the critic extrapolates highest. That rule already scores 0.125
+    at env step 0 (0.0 after 10,000 pretraining steps) where the plain BC ODE scores 0.375. The BC actor clones
+    the failing rollouts it collects and falls to 0.0 by 1k env steps. Cloning the success buffer
+    (`qc.clone success`), keeping the demos in the buffer (the QC paper), SDE candidates, or τ 0.05 with 10,000
+    pretraining steps all end at 0.0-0.03.
+  - EXPO: its critic starts untrained (Q -0.1 against MC -36); argmax Q over base and edited samples falls from
+    0.375 to 0.0 by 2k env steps as the base clones the failing rollouts; the base ODE ends at 0.06-0.125.
+  Both are an extrapolation failure of argmax-Q selection over a policy cloned from its own replay, which the
+  paper's verdict on QC names ("supervised extraction of the best sample cannot learn new behaviour").
 For every method the run must stay finite (no NaN parameters or metrics); BPTT must log finite chain
 gradient norms.
 """
@@ -122,8 +130,10 @@ SUCCESS_MARGIN = 4 / EVAL_EPISODES
 IMPROVING = ("ogpo", "ogpo+", "ogpo+ca", "awr", "fpo", "calql", "wsrl", "dppo")
 NOT_IMPROVING = {  # documented expectations, measured numbers in the module docstring
     "bptt": "the paper expects BPTT to fail (measured 0.0 success)",
-    "qc": "QC's argmax-Q acting over its replay-cloned actor drives into an unvisited corner (0.0 at 4k and 12k steps)",
-    "expo": "EXPO's argmax-Q over its replay-cloned base drives into an unvisited corner (0.0 at 4k and 12k steps)",
+    "qc": "QC's best-of-N under a critic that only saw expert data picks extrapolation errors (0.125 at step 0), "
+          "and its actor clones those rollouts (0.0)",
+    "expo": "EXPO's argmax-Q over base and edits under a young optimistic critic, with a base cloned from those "
+            "rollouts (0.06)",
 }
 ALL_METHODS = (*IMPROVING, "dsrl", *NOT_IMPROVING)
 

@@ -58,6 +58,13 @@ ALGORITHMS: dict[str, AlgoInfo] = {
 }
 
 
+def pretrains_critic_offline(cfg: RunConfig) -> bool:
+    """The method warm-starts its critic on the demonstrations before going online (calql, wsrl, qc; see
+    train/critic_pretrain.py), so fine-tuning needs them; a step count of 0 turns that off."""
+    cls = ALGORITHMS[cfg.train.algo].cls
+    return getattr(cls, "offline_critic_pretraining", False) and cls.configured_critic_pretrain_steps(cfg) != 0
+
+
 def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu") -> Algorithm:
     name, kind = cfg.train.algo, cfg.policy.kind
     if name not in ALGORITHMS:
@@ -71,4 +78,5 @@ def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu"
     return algo
 
 
-__all__ = ["ALGORITHMS", "AlgoInfo", "Algorithm", "NonFiniteLossError", "OGPO", "make_algorithm"]
+__all__ = ["ALGORITHMS", "AlgoInfo", "Algorithm", "NonFiniteLossError", "OGPO", "make_algorithm",
+           "pretrains_critic_offline"]

@@ -127,6 +127,10 @@ class Algorithm:
         next_actions = self.policy_target.sample(next_obs, c.target_sample_mode)
         return self.critic_target(next_obs, next_actions), c.target_aggregation
 
+    def bootstrap(self, batch: SequenceBatch) -> Tensor:
+        """The TD target's factor on the next value [B]: gamma^L * (1 - terminal) (EXPO's code: gamma once)."""
+        return batch.bootstrap
+
     @property
     def success_min_steps(self) -> int:
         """Successful steps the success buffer needs before it is used: `actor.success_min_steps`, or with -1 the
@@ -168,7 +172,7 @@ class Algorithm:
         c = self.cfg.critic
         with torch.no_grad():
             next_q, how = self.target_next_q(batch.next_obs)
-            target = td_target(batch.reward_sum, batch.bootstrap, next_q, how)
+            target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
         q = self.critic(batch.obs, batch.actions)  # [M, B]
         loss = critic_loss(q, target)
         check_finite("critic loss", loss)

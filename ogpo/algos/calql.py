@@ -173,9 +173,13 @@ class CalQL(OGPO):
         if not 0.0 <= self.cfg.calql.mixing_ratio < 1.0:
             raise OGPOError(f"calql.mixing_ratio must be in [0, 1), got {self.cfg.calql.mixing_ratio}")
 
+    @staticmethod
+    def configured_critic_pretrain_steps(cfg) -> int:
+        return cfg.calql.critic_pretrain_steps
+
     @property
     def critic_pretrain_steps(self) -> int:
-        return self.cfg.calql.critic_pretrain_steps
+        return self.configured_critic_pretrain_steps(self.cfg)
 
     def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
         """The online loop's replay buffer: one that knows each finished episode's Monte-Carlo returns."""

@@ -1,29 +1,41 @@
 """EXPO (Dong et al.): an expressive base GCP kept trained by BC, plus a light edit policy.
 
-- Base GCP: flow-matching loss on replay chunks (all data), the shared actor schedule and EMA (`policy_target`).
+- Base GCP: flow-matching loss on replay chunks (all data), with its EMA (`policy_target`).
 - Edit policy: tanh-Gaussian on (s, a_base) whose output, times beta = `expo.edit_scale`, is added to a_base and
-  clipped to [-1, 1]. Trained SAC-style to maximise Q(s, clip(a + beta*e)) - alpha * log pi(e|s, a) on replay
-  chunks a (as EXPO's code), Q aggregated over all online heads by `critic.target_aggregation` (EXPO: mean),
-  alpha auto-tuned towards `expo.target_entropy` * D (RLPD/EXPO: -D/2, here of the unscaled edit).
+  clipped to [-1, 1]. Trained SAC-style to maximise Q(s, clip(a + beta*e)) - alpha * log pi(e|s, a), alpha
+  auto-tuned towards `expo.target_entropy` * D.
 - On-the-fly selection: sample `expo.num_samples` base chunks and edit each of them once, then take the argmax
   of Q over the 2N candidates, Q = min over `expo.num_min_qs` randomly drawn target heads (EXPO: 2 of 10).
-  Acting samples the base from the EMA policy; TD targets from the current one and evaluate the chosen next
-  chunk on a freshly drawn head subset (both as EXPO's code); no entropy backup (EXPO's scripts).
+  Acting samples the base from the EMA policy, as do the TD targets, which evaluate the chosen next chunk on a
+  freshly drawn head subset; no entropy backup.
 
-EXPO runs 20 critic updates per env step with one actor/edit update after them (`--train.utd 20
---train.actor_update_every 20`); the edit policy has the critic's width and depth. The paper's verdict: a
-bounded residual can expand the support only in a limited manner, so EXPO reaches at most the nearby mode;
-it is strong where small corrections suffice (dense, dexterous Adroit).
+As the authors ran it (OGPO_public `ogpo/agents/expo.py`, `scripts/expo/*.sh`), each a switch:
+- full updates: every update is critic, edit, temperature and base BC (`train.actor_update_every 1`), 4 per env
+  step, 20 on square (`train.utd`; the cpu preset runs 1);
+- the edit policy trains on the EMA base policy's samples at replay states (`expo.edit_inputs base_samples`;
+  ogpo used replay chunks) and maximises the min over 2 random online heads (`expo.edit_heads`; ogpo used the
+  mean over all);
+- its temperature targets -D/2 on the log-probs of the *scaled* edit (`expo.entropy_of scaled`). With beta 0.05
+  those are 3.0 nats per dimension above the unit edit's, so the target is out of reach and alpha keeps growing:
+  the edit is pushed towards maximal entropy within its bound. `unit` puts the target on tanh(u) instead;
+- evaluation scores the EMA base GCP alone (`expo.evaluate base`, the evaluation their code logs);
+  `eval_acting/*` scores base-and-edit selection as it acts;
+- their TD target discounts a chunk by gamma once although its reward is the H-step discounted sum
+  (`expo.chunk_discount per_chunk`); ogpo's cpu preset uses gamma^H.
+The paper's verdict: a bounded residual can expand the support only in a limited manner, so EXPO reaches at most
+the nearby mode; it is strong where small corrections suffice (dense, dexterous Adroit).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
 
 from ogpo.algos.sac import OffPolicyBaseline, SACTrainer, TanhGaussian, ensemble_value, select_heads
-from ogpo.buffers import ReplayBuffer
-from ogpo.critics import aggregate, pick, score_candidates
+from ogpo.buffers import ReplayBuffer, SequenceBatch
+from ogpo.critics import pick, score_candidates
 from ogpo.policies import GenerativePolicy
 
 
@@ -36,7 +48,9 @@ class EXPO(OffPolicyBaseline):
         dim = policy.chunk_dim
         self.edit_policy = TanhGaussian(policy.obs_dim + dim, dim, c.hidden_dim, c.num_layers, e.edit_scale,
                                         e.init_temperature).to(self.device)
-        self.sac = SACTrainer(self.edit_policy, e.sac_lr, e.target_entropy * dim)
+        scaled = e.entropy_of == "scaled"  # log-probs of beta*tanh(u): those of tanh(u) minus D*log(beta)
+        self.sac = SACTrainer(self.edit_policy, e.sac_lr, e.target_entropy * dim,
+                              log_prob_shift=-dim * math.log(e.edit_scale) if scaled else 0.0)
         self.extra_modules["edit_policy"] = self.edit_policy
         self.extra_optimizers.update(self.sac.optimizers("edit_policy"))
 
@@ -68,19 +82,33 @@ class EXPO(OffPolicyBaseline):
         """Best of base and edited samples; `ode` samples the base by ODE and takes the edit policy's mode."""
         return self.select(obs, self.candidates(self.policy_target, obs, mode, generator), generator)
 
+    def evaluation_policy(self):
+        return self.policy_target if self.cfg.expo.evaluate == "base" else self
+
     def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
         c = self.cfg.critic
-        actions = self.select(next_obs, self.candidates(self.policy, next_obs, c.target_sample_mode))
+        actions = self.select(next_obs, self.candidates(self.policy_target, next_obs, c.target_sample_mode))
         return select_heads(self.critic_target(next_obs, actions), self.cfg.expo.num_min_qs, c.target_aggregation)
 
+    def bootstrap(self, batch: SequenceBatch) -> Tensor:
+        if self.cfg.expo.chunk_discount == "per_step":
+            return batch.bootstrap
+        return self.cfg.critic.discount * (batch.bootstrap > 0).to(batch.bootstrap.dtype)  # gamma * (1 - terminal)
+
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
-        a, c = self.cfg.actor, self.cfg.critic
+        a, c, e = self.cfg.actor, self.cfg.critic, self.cfg.expo
         batch = replay.sample(a.bc_batch_size, self.policy.horizon, c.discount)
-        bc = self.policy.bc_loss(batch.obs, batch.actions)
+        obs = batch.obs
+        # The edit policy's inputs are drawn before this step's base update, from the EMA base (as EXPO's code).
+        if e.edit_inputs == "base_samples":
+            with torch.no_grad():
+                base = self.policy_target.sample(obs, c.target_sample_mode)
+        else:
+            base = batch.actions
+        bc = self.policy.bc_loss(obs, batch.actions)
         stats = {"actor/bc_loss": bc.detach(), "actor/grad_norm": self.actor_step(bc).detach(),
                  "actor/lr": torch.tensor(self.actor_opt.param_groups[0]["lr"])}
-        obs, base = batch.obs, batch.actions
         x = torch.cat([obs, base], -1)
-        stats.update(self.sac.update(x, lambda delta: aggregate(
-            self.critic(obs, (base + delta).clamp(-1.0, 1.0)), c.target_aggregation)))
+        stats.update(self.sac.update(x, lambda delta: ensemble_value(
+            self.critic(obs, (base + delta).clamp(-1.0, 1.0)), e.edit_heads, c.target_aggregation)))
         return stats

@@ -88,8 +88,10 @@ class SACTrainer:
     """One SAC actor step, max_pi E[Q(x, a) - alpha * log pi(a|x)], and one temperature step towards the target
     entropy (loss -log_alpha * (log pi + H_target), SB3), each with its own Adam."""
 
-    def __init__(self, head: TanhGaussian, lr: float, target_entropy: float):
-        self.head, self.target_entropy = head, target_entropy
+    def __init__(self, head: TanhGaussian, lr: float, target_entropy: float, log_prob_shift: float = 0.0):
+        """`log_prob_shift` is added to the head's log-probs (of tanh(u)) in the temperature loss: -D*log(scale)
+        targets the entropy of the scaled action instead (EXPO's code)."""
+        self.head, self.target_entropy, self.log_prob_shift = head, target_entropy, log_prob_shift
         self.actor_opt = torch.optim.Adam(head.actor_parameters(), lr=lr, fused=True)
         self.temperature_opt = torch.optim.Adam([head.log_alpha], lr=lr)
 
@@ -103,7 +105,7 @@ class SACTrainer:
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward(inputs=self.head.actor_parameters())  # no gradient into the critic that scored it
         self.actor_opt.step()
-        temperature_loss = -(self.head.log_alpha * (log_prob.detach() + self.target_entropy)).mean()
+        temperature_loss = -(self.head.log_alpha * (log_prob.detach() + self.log_prob_shift + self.target_entropy)).mean()
         self.temperature_opt.zero_grad(set_to_none=True)
         temperature_loss.backward()
         self.temperature_opt.step()

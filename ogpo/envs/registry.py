@@ -63,6 +63,8 @@ class Task:
         return replace(self.with_env_meta(self, env_meta), env_meta=env_meta)
     defaults: dict = field(default_factory=dict)
     """Per-task overrides of the run config, applied on top of the chosen preset."""
+    algo_defaults: dict = field(default_factory=dict)
+    """{algo: {preset: overrides}}: a method's settings for this task (its launch script's), applied after its switches."""
 
 
 RENDER_SIZE = 256

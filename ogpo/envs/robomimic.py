@@ -205,6 +205,22 @@ def _task_from_env_meta(task: Task, env_args: dict) -> Task:
                    make_render_env=functools.partial(RobomimicEnv, env_args, spec, render=True))
 
 
+def _both(values: dict) -> dict:
+    return {"paper": values, "cpu": values}
+
+
+# The baselines' launch scripts (OGPO_public scripts/<method>/{square,toolhang,transport}.sh) where they differ from
+# the method's defaults; lift and can have no scripts and take square's. CPU runs keep EXPO at one full update per
+# env step (ALGO_PRESET_SCALES) and the cpu preset's network sizes.
+_SQUARE_LIKE = {"qc": _both({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}}}
+_ALGO_DEFAULTS = {
+    "lift": _SQUARE_LIKE, "can": _SQUARE_LIKE, "square": _SQUARE_LIKE,
+    "tool_hang": {"qc": {"paper": {"critic.tau": 0.05, "critic.num_layers": 5}, "cpu": {"critic.tau": 0.05}},
+                  "expo": {"paper": {"train.warmup_env_steps": 40_000}}},
+    "transport": {},
+}
+
+
 def _scripted_demos(name: str, num_episodes: int, seed: int):
     from ogpo.envs.robosuite_experts import expert_demos
 
@@ -236,6 +252,7 @@ for _name, _spec in _TASKS.items():
         # Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps;
         # lift's BC success also jumps by 0.4 within 100 steps, hence the frequent checks.
         # The authors' robomimic wrapper adds +5 on the success step (`reward - 1`, then `+ 5.0`).
+        algo_defaults=_ALGO_DEFAULTS[_name],
         defaults={"paper": {"train.success_bonus": 5.0},
                   "cpu": {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25, "train.success_bonus": 5.0}},
     ))

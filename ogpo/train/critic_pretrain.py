@@ -1,7 +1,7 @@
-"""Offline critic pretraining on the demonstrations, for methods that warm-start their critic (calql, wsrl).
+"""Offline critic pretraining on the demonstrations, for methods that warm-start their critic (calql, wsrl, qc).
 
 `finetune` calls `pretrain_critic` once, before the first evaluation, for an Algorithm whose
-`offline_critic_pretraining` is true; a resumed run skips it (its checkpoint already holds the critic). The
+`offline_critic_pretraining` is true (and its configured step count is not 0); a resumed run skips it (its checkpoint already holds the critic). The
 method supplies the update (`algo.pretrain_critic_update(demo_buffer)`, e.g. Cal-QL's calibrated CQL step) and
 its length (`algo.critic_pretrain_steps`); this module owns the data and the logging. The demonstrations are
 sampled as the online loop samples its replay buffer (H-step sequences, chunked TD), from a buffer that also

@@ -22,7 +22,7 @@ import torch
 from tqdm import tqdm
 
 from ogpo import Interrupted, OGPOError
-from ogpo.algos import NonFiniteLossError, make_algorithm
+from ogpo.algos import NonFiniteLossError, make_algorithm, pretrains_critic_offline
 from ogpo.buffers import ReplayBuffer
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
@@ -90,9 +90,10 @@ def add_demos(replay: ReplayBuffer, row: int, demos: DemoSet, normalizer: Normal
 
 def acting_policy_name(algo) -> str:
     """The checkpoint group `ogpo eval` rebuilds: the evaluated GCP, or the whole method."""
-    if not algo.acts_with_policy_target:
+    evaluated = algo.evaluation_policy()
+    if evaluated is algo:
         return "algorithm"
-    return "policy" if algo.cfg.train.eval_policy == "online" else "policy_target"
+    return "policy" if evaluated is algo.policy else "policy_target"
 
 
 def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str | None = None, resume: bool = False,
@@ -140,7 +141,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         replay = algo.make_replay(rows, t.buffer_capacity, task.obs_dim, task.act_dim)
     else:
         replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
-    offline_critic = getattr(algo, "offline_critic_pretraining", False)  # calql, wsrl: see train/critic_pretrain.py
+    offline_critic = pretrains_critic_offline(cfg)  # calql, wsrl, qc: train/critic_pretrain.py
     if not resume and offline_critic:
         if demos is None:
             raise OGPOError(f"{t.algo} pretrains its critic offline on the demonstrations, but none were given (pass "
@@ -184,7 +185,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                           t.eval_mode, device, eval_envs, probe, video)
         if probe is not None:
             write_q_vs_mc(run.path, state.env_steps, probe.pairs)
-        if t.eval_acting and algo.acts_with_policy_target:  # the rollout rule itself (best-of-N SDE chunks)
+        if t.eval_acting and algo.evaluation_policy() is not algo:  # the rollout rule itself (e.g. best-of-N)
             acting = evaluate(task, algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs)
             result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()})
         state.last_eval_steps = state.env_steps
@@ -226,7 +227,8 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
 
     if not resume:
         if offline_critic:  # a resumed run's checkpoint already holds the pretrained critic
-            pretrain_critic(algo, demos, normalizer, run, progress=progress)
+            steps = init_meta.get("bc_steps") if algo.critic_pretrain_steps < 0 else None  # as long as its BC (QC)
+            pretrain_critic(algo, demos, normalizer, run, steps=steps, progress=progress)
         run_eval()  # the BC start, at env step 0
         state.next_eval = t.eval_every
     obs_running = envs.start()
