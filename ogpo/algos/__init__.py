@@ -62,7 +62,7 @@ def pretrains_critic_offline(cfg: RunConfig) -> bool:
     """The method warm-starts its critic on the demonstrations before going online (calql, wsrl, qc; see
     train/critic_pretrain.py), so fine-tuning needs them; a step count of 0 turns that off."""
     cls = ALGORITHMS[cfg.train.algo].cls
-    return getattr(cls, "offline_critic_pretraining", False) and cls.configured_critic_pretrain_steps(cfg) != 0
+    return cls.offline_critic_pretraining and cls.configured_critic_pretrain_steps(cfg) != 0
 
 
 def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu") -> Algorithm:

@@ -127,6 +127,18 @@ class Algorithm:
         next_actions = self.policy_target.sample(next_obs, c.target_sample_mode)
         return self.critic_target(next_obs, next_actions), c.target_aggregation
 
+    offline_critic_pretraining = False
+    """`finetune` first trains the critic on the demonstrations (train/critic_pretrain.py) for
+    `configured_critic_pretrain_steps(cfg)` updates of `pretrain_critic_update` (calql, wsrl, qc)."""
+
+    @staticmethod
+    def configured_critic_pretrain_steps(cfg: RunConfig) -> int:
+        return 0
+
+    @property
+    def critic_pretrain_steps(self) -> int:
+        return self.configured_critic_pretrain_steps(self.cfg)
+
     def bootstrap(self, batch: SequenceBatch) -> Tensor:
         """The TD target's factor on the next value [B]: gamma^L * (1 - terminal) (EXPO's code: gamma once)."""
         return batch.bootstrap

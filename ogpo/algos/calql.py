@@ -177,10 +177,6 @@ class CalQL(OGPO):
     def configured_critic_pretrain_steps(cfg) -> int:
         return cfg.calql.critic_pretrain_steps
 
-    @property
-    def critic_pretrain_steps(self) -> int:
-        return self.configured_critic_pretrain_steps(self.cfg)
-
     def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
         """The online loop's replay buffer: one that knows each finished episode's Monte-Carlo returns."""
         return CalibratedReplayBuffer(num_rows, capacity, obs_dim, act_dim, self.cfg.critic.discount, self.device)

@@ -35,10 +35,6 @@ class QC(OffPolicyBaseline):
     def configured_critic_pretrain_steps(cfg) -> int:
         return cfg.qc.critic_pretrain_steps
 
-    @property
-    def critic_pretrain_steps(self) -> int:
-        return self.configured_critic_pretrain_steps(self.cfg)
-
     def pretrain_critic_update(self, demos: ReplayBuffer) -> dict[str, Tensor]:
         """One TD step on a batch of demonstration sequences (train/critic_pretrain.py; counters untouched)."""
         c = self.cfg.critic
