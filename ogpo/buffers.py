@@ -15,10 +15,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from ogpo import OGPOError
+
+
+def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
+    """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
+    return (rewards + bonus * (success & terminated)).astype(rewards.dtype) if bonus else rewards
 
 
 @dataclass

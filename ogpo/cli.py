@@ -270,6 +270,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--local", action="store_true", help="run one after another in this process, without Ray")
     p.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a new local Ray)")
     p.add_argument("--cpus-per-run", type=int, default=1, help="Ray CPUs, torch threads and env workers per run")
+    p.add_argument("--gpus-per-run", type=float,
+                   help="Ray GPUs per run with train.device cuda (default 0.25: four runs share a GPU; CPU runs ask none)")
     p.add_argument("--dry-run", action="store_true", help="print the grid and what each run would do")
     p.add_argument("--retry-failed", action="store_true",
                    help="rerun only the runs whose last try failed (as SWEEP_DIR/sweep_state.json records)")

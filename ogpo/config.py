@@ -283,6 +283,14 @@ class DSRLConfig:
     """TD targets and the noise policy use the min over this many random critic heads (DSRL: min of 2); 0: all heads by critic.target_aggregation."""
     backup_entropy: bool = True
     """Subtract alpha * log pi(w'|s') in the TD target (SB3's soft backup, which DSRL runs on)."""
+    variant: str = "noise"
+    """noise: one critic Q(s, w) on executed (state, noise, chunk reward, next state) transitions (DSRL's code, the authors'); na: noise aliasing (an action critic on replay chunks, a distilled noise critic)."""
+    chunk_reward: str = "max"
+    """variant noise: a chunk's reward from its steps' rewards: max (the authors' runner) or sum (discounted, as the action critic's)."""
+    grad_clip: float = 1.0
+    """Gradient-norm clip of the noise policy and (variant noise) of the critic (DSRL's code: 1.0); 0: none."""
+    eval_noise: str = "sample"
+    """What evaluation feeds the GCP: sample (a draw of the noise policy, the authors' eval) or mode (s*tanh(mu))."""
 
 
 @dataclass
@@ -443,7 +451,10 @@ ALGO_PRESETS: dict[str, dict[str, Any]] = {
     # same per-parameter update as two), target critics at tau 0.005.
     "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
            "critic.weight_decay": 0.0, "actor.lr": 3e-4, "actor.lr_end": 3e-4, "actor.lr_warmup": 0},
-    "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False},
+    # DSRL's code: mean over 10 heads, no soft backup, target entropy -D/2 of the noise, tau 0.005 (0.05 on square).
+    "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "dsrl.num_min_qs": 0,
+             "critic.target_aggregation": "mean", "dsrl.backup_entropy": False, "dsrl.target_entropy": -0.5,
+             "critic.tau": 0.005, "critic.lr": 3e-4, "critic.weight_decay": 0.0},
     "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
              "critic.weight_decay": 1e-5, "actor.tau": 0.005, "actor.lr": 3e-4, "actor.lr_end": 3e-4,
              "actor.lr_warmup": 0, "train.actor_update_every": 1},
@@ -470,6 +481,8 @@ ALGO_PRESET_SCALES: dict[str, dict[str, dict[str, Any]]] = {
     # EXPO's code: 4 full updates (critic, edit, temperature, base BC) per env step, 20 on square; one on CPU. Its
     # per-chunk discount is a slip (H-step rewards need gamma^H): the paper preset keeps it to reproduce EXPO's numbers.
     "expo": {"paper": {"train.utd": 4.0, "expo.chunk_discount": "per_chunk"}, "cpu": {"train.utd": 1.0}},
+    # DSRL's code: 20 updates per executed chunk (5 per env step at H 4; square 4 per chunk), each cheap (no chain).
+    "dsrl": {"paper": {"train.utd": 5.0}, "cpu": {"train.utd": 1.0}},
 }
 
 CHOICES: dict[str, tuple[str, ...]] = {
@@ -481,6 +494,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),
     "fpo.sample_mode": ("ode", "sde"), "bptt.mode": ("ode", "sde"), "bptt.critic": ("online", "target"),
+    "dsrl.variant": ("noise", "na"), "dsrl.chunk_reward": ("max", "sum"), "dsrl.eval_noise": ("sample", "mode"),
     "qc.candidate_mode": ("ode", "sde"), "qc.clone": ("replay", "success"), "qc.evaluate": ("bc", "best_of_n"),
     "expo.edit_inputs": ("base_samples", "replay"), "expo.entropy_of": ("scaled", "unit"),
     "expo.evaluate": ("base", "full"), "expo.chunk_discount": ("per_step", "per_chunk"),

@@ -29,7 +29,7 @@ from tqdm import tqdm
 from ogpo import Interrupted, OGPOError
 from ogpo.algos import ALGORITHMS, pretrains_critic_offline
 from ogpo.pipeline import DEMO_SEED_OFFSET, generate_demos
-from ogpo.config import RunConfig, apply_overrides, build_config
+from ogpo.config import RunConfig, TrainConfig, apply_overrides, build_config
 from ogpo.data import read_demos
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.registry import get_task
@@ -200,6 +200,18 @@ def execution_overrides(task: str, overrides: dict, cpus_per_run: int) -> dict:
     return {k: v for k, v in extra.items() if k not in overrides}
 
 
+GPU_SHARE = 0.25
+"""GPUs a CUDA run requests from Ray unless --gpus-per-run says otherwise: four runs share one GPU."""
+
+
+def run_gpus(overrides: dict, gpus_per_run: float | None = None) -> float:
+    """Ray GPUs for a run with these overrides: none on CPU; on CUDA `gpus_per_run`, default GPU_SHARE. A CUDA run
+    must ask, since Ray hides the GPUs (CUDA_VISIBLE_DEVICES) from a task that requests none."""
+    if not str(overrides.get("train.device", TrainConfig.device)).startswith("cuda"):
+        return 0.0
+    return GPU_SHARE if gpus_per_run is None else gpus_per_run
+
+
 def typed(cfg: RunConfig, overrides: dict) -> dict:
     """The overrides as the config holds them, so `--set train.env_steps=200` and TOML's 200 record alike."""
     return {key: getattr(getattr(cfg, key.partition(".")[0]), key.partition(".")[2]) for key in overrides}
@@ -295,6 +307,7 @@ def record_outcome(out: Path, outcome: "Outcome") -> None:
     state["runs"][str(outcome.job.path.relative_to(out))] = {
         "status": "failed" if outcome.status == "failed" else "finished", "error": outcome.message,
         "updated": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    out.mkdir(parents=True, exist_ok=True)  # a run can fail before anything made the sweep directory
     write_json_atomic(out / STATE_FILE, state)
 
 
@@ -542,8 +555,10 @@ def run_local(plan: Plan, grid: Grid, out: Path) -> list[Outcome]:
     return outcomes
 
 
-def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out: Path) -> list[Outcome]:
-    """BC starts and runs as Ray tasks of `cpus_per_run` CPUs, runs depending on their task's BC start."""
+def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out: Path,
+            gpus_per_run: float | None = None) -> list[Outcome]:
+    """BC starts and runs as Ray tasks of `cpus_per_run` CPUs (and `run_gpus` GPUs), runs depending on their task's
+    BC start."""
     ray = import_ray()
     own = not ray.is_initialized()  # else use the Ray this process already started
     if own and address:
@@ -560,7 +575,8 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out:
             if start.action in ("build", "rebuild"):
                 tqdm.write(f"{start.task} bc: building the clip-BC start -> {start.path}")
                 extra = execution_overrides(start.task, grid.overrides, cpus_per_run)
-                results[start.task] = build_task.remote(start.task, bc_config(grid, start.task, extra), start.path)
+                results[start.task] = build_task.options(num_gpus=run_gpus(grid.overrides, gpus_per_run)).remote(
+                    start.task, bc_config(grid, start.task, extra), start.path)
                 pending[results[start.task]] = start
         outcomes = {}
         for job in plan.jobs:
@@ -570,7 +586,8 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out:
                 continue
             tqdm.write(start_line(job))
             extra = execution_overrides(job.spec.task, job.spec.overrides, cpus_per_run)
-            pending[run_task.remote(job, results[job.spec.task], plan.preset, extra)] = job
+            gpus = run_gpus(job.spec.overrides, gpus_per_run)
+            pending[run_task.options(num_gpus=gpus).remote(job, results[job.spec.task], plan.preset, extra)] = job
         runs = sum(isinstance(item, Job) for item in pending.values())
         with tqdm(total=runs, desc="sweep", unit="run", mininterval=2) as bar:
             while pending:
@@ -596,7 +613,7 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out:
 
 
 def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = None, cpus_per_run: int = 1,
-              dry_run: bool = False, retry_failed: bool = False) -> list[Outcome]:
+              dry_run: bool = False, retry_failed: bool = False, gpus_per_run: float | None = None) -> list[Outcome]:
     """Validate the grid, then skip, resume or start each run; prints one line per run and a summary table."""
     if cpus_per_run < 1:
         raise OGPOError(f"--cpus-per-run must be at least 1, got {cpus_per_run}")
@@ -604,14 +621,16 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
         raise OGPOError("--address names a Ray cluster; drop it or --local")
     plan = make_plan(grid, out, retry_failed)
     address = None if local else address or os.environ.get("RAY_ADDRESS")  # `ray job submit` sets RAY_ADDRESS
-    where = "in this process" if local else f"on Ray ({address or 'local'}, {cpus_per_run} CPU(s) per run)"
+    gpus = max((run_gpus(j.spec.overrides, gpus_per_run) for j in plan.jobs), default=0.0)
+    per_run = f"{cpus_per_run} CPU(s)" + (f" and {gpus:g} GPU(s)" if gpus else "")
+    where = "in this process" if local else f"on Ray ({address or 'local'}, {per_run} per run)"
     labels = len(dict.fromkeys(j.spec.label for j in plan.jobs))
     print(f"sweep {out}: {len(plan.jobs)} runs ({len(plan.starts)} task(s) x {labels} label(s) x "
           f"{len(dict.fromkeys(grid.seeds))} seed(s)), preset {grid.preset}, {where}")
     if dry_run:
         print("\n".join(plan_lines(plan)))
         return []
-    outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out)
+    outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run)
     print(summary_table(outcomes))
     counts = {status: sum(o.status == status for o in outcomes)
               for status in ("finished", "skipped", "failed", "pending", "interrupted")}
@@ -623,7 +642,7 @@ def sweep_from_args(args: argparse.Namespace) -> list[Outcome]:
     """`ogpo sweep`: OGPOError (exit code 2) if any run failed."""
     grid = grid_from_args(args)
     outcomes = run_sweep(grid, Path(args.out), args.local, args.address, args.cpus_per_run, args.dry_run,
-                         args.retry_failed)
+                         args.retry_failed, args.gpus_per_run)
     failed = [o for o in outcomes if o.status == "failed"]
     stopped = [o for o in outcomes if o.status == "interrupted"]
     if stopped and not failed:

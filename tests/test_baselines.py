@@ -3,6 +3,7 @@ resume through a checkpoint, their acting rules against brute force, and that ev
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -27,10 +28,24 @@ TINY = {"policy.hidden_dim": 32, "policy.num_layers": 2, "policy.time_embed_dim"
         "critic.discount": 0.9}  # toy-bimodal's own discount is 0, which would hide every TD-target option
 
 
+NA = {"dsrl.variant": "na"}
+
+
 def tiny_algo(name: str, seed: int = 0, kind: str = "flow", **overrides):
+    """A tiny method on toy-bimodal; DSRL's noise variant comes with 32 executed chunks in its own buffer."""
     torch.manual_seed(seed)
     cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**TINY, "policy.kind": kind, **overrides})
-    return make_algorithm(make_policy(1, 2, cfg.policy), cfg)
+    algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg)
+    if name == "dsrl" and algo.noise_space:
+        gen = torch.Generator().manual_seed(100)
+        n, dim = 32, algo.policy.chunk_dim
+        chunks = {"obs": torch.randn(n, 1, generator=gen), "noise": torch.rand(n, dim, generator=gen) * 3 - 1.5,
+                  "reward": torch.rand(n, generator=gen), "bootstrap": (torch.rand(n, generator=gen) > 0.3) * 0.9,
+                  "next_obs": torch.randn(n, 1, generator=gen)}
+        for k, v in chunks.items():
+            algo.chunks[k][:n] = v
+        algo.num_chunks = n
+    return algo
 
 
 def params(module: nn.Module) -> list[torch.Tensor]:
@@ -113,7 +128,8 @@ def test_diffusion_policy_runs(name):
 @pytest.mark.parametrize("name,key,value", [
     ("qc", "qc.best_of_n", 1), ("qc", "qc.candidate_mode", "sde"), ("qc", "qc.clone", "success"),
     ("dsrl", "dsrl.noise_action_scale", 0.3), ("dsrl", "dsrl.sac_lr", 3e-3), ("dsrl", "dsrl.init_temperature", 0.1),
-    ("dsrl", "dsrl.target_entropy", 5.0), ("dsrl", "dsrl.num_min_qs", 0), ("dsrl", "dsrl.backup_entropy", False),
+    ("dsrl", "dsrl.target_entropy", 5.0), ("dsrl", "dsrl.num_min_qs", 2), ("dsrl", "dsrl.backup_entropy", True),
+    ("dsrl", "dsrl.variant", "na"), ("dsrl", "dsrl.grad_clip", 0.0),
     ("expo", "expo.edit_scale", 0.5), ("expo", "expo.num_samples", 1), ("expo", "expo.sac_lr", 3e-3),
     ("expo", "expo.init_temperature", 0.1), ("expo", "expo.target_entropy", 5.0), ("expo", "expo.num_min_qs", 0),
     ("expo", "expo.edit_heads", 0), ("expo", "expo.edit_inputs", "replay"), ("expo", "expo.entropy_of", "unit"),
@@ -214,21 +230,23 @@ def test_qc_more_samples_pick_higher_q_and_the_actor_is_cloned_on_replay():
 # DSRL
 
 
-def test_dsrl_never_changes_the_base_policy():
-    algo = tiny_algo("dsrl")
+@pytest.mark.parametrize("variant", ["noise", "na"])
+def test_dsrl_never_changes_the_base_policy(variant):
+    algo = tiny_algo("dsrl", **{"dsrl.variant": variant})
     replay = filled_replay(24, capacity=64, random_ends=True)
     policy, policy_target = params(algo.policy), params(algo.policy_target)
-    noise_policy, noise_critic = params(algo.noise_policy), params(algo.noise_critic)
+    noise_critic = algo.critic if variant == "noise" else algo.noise_critic
+    noise_policy, noise_critic_params = params(algo.noise_policy), params(noise_critic)
     for _ in range(4):
         algo.update(replay)
     assert same(algo.policy, policy) and same(algo.policy_target, policy_target)
     assert all(p.grad is None for p in algo.policy.parameters())
-    assert not same(algo.noise_policy, noise_policy) and not same(algo.noise_critic, noise_critic)
+    assert not same(algo.noise_policy, noise_policy) and not same(noise_critic, noise_critic_params)
 
 
 @pytest.mark.parametrize("scale", [0.3, 1.5])
 def test_dsrl_actions_are_the_gcp_of_bounded_noise(scale):
-    algo = tiny_algo("dsrl", **{"dsrl.noise_action_scale": scale})
+    algo = tiny_algo("dsrl", **{"dsrl.noise_action_scale": scale, "dsrl.eval_noise": "mode"})
     algo.update(filled_replay(24, capacity=64, random_ends=True))
     obs = torch.randn(64, 1)
     for mode in ("sde", "ode"):
@@ -242,7 +260,7 @@ def test_dsrl_actions_are_the_gcp_of_bounded_noise(scale):
 
 
 def test_dsrl_td_target_uses_the_gcp_of_policy_noise_with_a_soft_backup():
-    algo = tiny_algo("dsrl")
+    algo = tiny_algo("dsrl", **NA, **{"dsrl.backup_entropy": True, "dsrl.num_min_qs": 2})
     algo.update(filled_replay(24, capacity=64, random_ends=True))
     next_obs = torch.randn(6, 1)
     torch.manual_seed(4)
@@ -258,7 +276,7 @@ def test_dsrl_td_target_uses_the_gcp_of_policy_noise_with_a_soft_backup():
 
 
 def test_dsrl_noise_critic_distils_the_action_critic():
-    algo = tiny_algo("dsrl", **{"critic.lr": 3e-3})
+    algo = tiny_algo("dsrl", **NA, **{"critic.lr": 3e-3})
     obs = torch.randn(64, 1)
     losses = [algo.distill_noise_critic(obs)["dsrl/noise_critic_loss"].item() for _ in range(60)]
     assert losses[-1] < 0.2 * losses[0]
@@ -276,7 +294,7 @@ def test_dsrl_stays_inside_the_base_policys_support_on_toy_bimodal():
     # narrow enough (unclipped, its tails reach within 0.04 of them).
     cfg = build_config("cpu", task="toy-bimodal", algo="dsrl", overrides={
         "policy.hidden_dim": 64, "policy.num_layers": 2, "critic.hidden_dim": 64, "critic.num_layers": 2,
-        "critic.num_critics": 2, "critic.batch_size": 64, "policy.clip_ode": True})
+        "critic.num_critics": 2, "critic.batch_size": 64, "policy.clip_ode": True, **NA})
     policy = make_policy(1, 2, cfg.policy)
     demos = torch.as_tensor(bimodal_expert(2000, 0).actions)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-3)
@@ -475,3 +493,58 @@ def test_dsrl_noise_beyond_one_is_not_a_dead_zone():
         policy = tiny_algo("dsrl", **{"policy.clip_ode": clip_ode}).policy
         chain = policy.sample_chain(obs, 8, "ode", torch.Generator().manual_seed(0), with_log_prob=False)
         assert bool((chain.latents[:, :, 1:-1].abs() > 1).any()) is beyond
+
+
+def test_dsrl_noise_variant_stores_executed_chunks_in_noise_space():
+    # act -> step -> replay -> observe, as the online loop does, on toy-pointmaze (H-step chunks of -1 rewards)
+    from ogpo.envs.vector import VecEnv
+    from ogpo.normalization import Normalizer
+    from ogpo.train.online import add_chunk
+
+    cfg = build_config("cpu", task="toy-pointmaze", algo="dsrl", overrides={**TINY, "train.success_bonus": 5.0})
+    algo = make_algorithm(make_policy(4, 2, cfg.policy), cfg)
+    identity = Normalizer(np.zeros(4, np.float32), np.ones(4, np.float32), -np.ones(2, np.float32), np.ones(2, np.float32))
+    envs, replay = VecEnv(get_task("toy-pointmaze"), 3, 0, workers=0), ReplayBuffer(3, 3000, 4, 2)
+    obs = identity.obs(envs.start())
+    chunks = algo.act(obs, "sde")
+    _, noise = algo._pending
+    chunk = envs.step_chunk(identity.actions_to_env(chunks))
+    add_chunk(replay, chunk, identity, torch.device("cpu"), 5.0)
+    algo.observe(chunk, replay)
+    h = algo.horizon
+    assert algo.num_chunks == 3 and torch.equal(algo.chunks["obs"][:3], obs) and torch.equal(algo.chunks["noise"][:3], noise)
+    assert torch.equal(algo.chunks["next_obs"][:3], torch.as_tensor(chunk.next_obs[h - 1]))
+    assert torch.equal(algo.chunks["reward"][:3], torch.full((3,), -1.0))  # the max of H rewards of -1
+    torch.testing.assert_close(algo.chunks["bootstrap"][:3], torch.full((3,), cfg.critic.discount ** h))
+    # a success inside the chunk: the max is the success step's reward plus the bonus, and nothing is bootstrapped
+    chunk.rewards[:, 0], chunk.success[h - 1, 0], chunk.terminated[h - 1, 0] = -1.0, True, True
+    chunk.rewards[h - 1, 0] = 0.0
+    algo._pending = (obs, noise)
+    algo.observe(chunk, replay)
+    assert algo.chunks["reward"][3] == 5.0 and algo.chunks["bootstrap"][3] == 0.0
+    envs.close()
+
+
+def test_dsrl_noise_variant_td_target_is_its_noise_critic_at_policy_noise():
+    algo = tiny_algo("dsrl")
+    assert algo.noise_space and not algo.scores_action_chunks and algo.critic_grad_clip == 1.0
+    next_obs = torch.randn(6, 1)
+    torch.manual_seed(4)
+    q, how = algo.target_next_q(next_obs)
+    torch.manual_seed(4)
+    with torch.no_grad():
+        noise, _ = algo.noise_policy(next_obs)
+        expected = algo.critic_target(next_obs, noise)  # no soft backup, every head, mean (DSRL's code)
+    assert torch.equal(q, expected) and how == "mean"
+    batch = algo.sample_chunks(16)
+    assert batch.actions.shape == (16, algo.policy.chunk_dim) and (batch.length == algo.horizon).all()
+    assert tiny_algo("dsrl", **{"dsrl.num_min_qs": 0}).update(filled_replay(4, capacity=8))  # its own data
+
+
+def test_dsrl_evaluation_draws_the_noise_policy_or_takes_its_mode():
+    obs = torch.randn(32, 1)
+    sampled, mode = tiny_algo("dsrl"), tiny_algo("dsrl", **{"dsrl.eval_noise": "mode"})
+    draws = [sampled.sample(obs, "ode", torch.Generator().manual_seed(s)) for s in (1, 2)]
+    assert not torch.equal(*draws)  # the authors evaluate a draw of pi_W
+    greedy = [mode.sample(obs, "ode", torch.Generator().manual_seed(s)) for s in (1, 2)]
+    assert torch.equal(*greedy)

@@ -90,9 +90,11 @@ def mode_fractions(actions: np.ndarray) -> tuple[float, float]:
 def test_qc_concentrates_on_one_mode_of_bimodal(tmp_path):
     """Measured: BC start 47% / 53% of actions left / right of x = 0, 9% / 13% near the left / right optimum;
     QC after 800 env steps: 0% / 100% near them (value 0.97)."""
-    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides=BIMODAL)
-    pretrain(cfg, tmp_path / "bc", get_task("toy-bimodal").expert(1000, 0), progress=False)
-    finetune(cfg, tmp_path / "qc", init_checkpoint=tmp_path / "bc", progress=False)
+    # Its acting rule is what concentrates (qc.evaluate best_of_n); its critic first learns on the demonstrations.
+    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides={**BIMODAL, "qc.evaluate": "best_of_n"})
+    demos = get_task("toy-bimodal").expert(1000, 0)
+    pretrain(cfg, tmp_path / "bc", demos, progress=False)
+    finetune(cfg, tmp_path / "qc", init_checkpoint=tmp_path / "bc", demos=demos, progress=False)
     bc, qc = greedy_bimodal_actions(tmp_path / "bc"), greedy_bimodal_actions(tmp_path / "qc")
     # The weak, symmetric start: both sides populated, few successes.
     assert 0.35 < (bc[:, 0] < 0).mean() < 0.65 and (bimodal_reward(bc) >= SUCCESS_REWARD).mean() < 0.25

@@ -13,7 +13,7 @@ from ogpo.config import build_config
 from ogpo.critics import random_head_min
 from ogpo.data.demoset import DemoSet
 from ogpo.normalization import Normalizer
-from ogpo.train.evaluate import with_success_bonus
+from ogpo.buffers import with_success_bonus
 from ogpo.train.online import demo_rewards
 from test_ogpo_math import tiny_algo
 

@@ -252,3 +252,48 @@ def test_a_run_stopped_by_a_signal_is_resumed_not_held_as_failed(local_sweep, tm
     assert not (tmp_path / "out" / "sweep_state.json").exists()  # nothing recorded as failed
     monkeypatch.setattr(sweep, "finetune", real)
     assert main(args) == 0 and run_lines(capsys.readouterr().out)["ogpo+/seed0"][-1] == "finished"
+
+
+def test_cuda_runs_request_a_share_of_a_gpu_from_ray(tmp_path, monkeypatch, capsys):
+    from ogpo import sweep as sweep_module
+
+    assert sweep_module.run_gpus({}) == 0.0 and sweep_module.run_gpus({"train.device": "cpu"}, 1.0) == 0.0
+    assert sweep_module.run_gpus({"train.device": "cuda"}) == sweep_module.GPU_SHARE == 0.25
+    assert sweep_module.run_gpus({"train.device": "cuda:1"}, 0.5) == 0.5
+    requested = []
+
+    class RayError(Exception):
+        pass
+
+    class FakeRay:  # records the resources of every task; each task "dies", so the sweep records failures
+        exceptions = type("exceptions", (), {"RayError": RayError})
+
+        def is_initialized(self):
+            return True
+
+        def remote(self, num_cpus):
+            ray = self
+
+            class Task:
+                def options(self, **resources):
+                    requested.append({"num_cpus": num_cpus, **resources})
+                    return self
+
+                def remote(self, *args):
+                    return object()
+            return lambda fn: Task()
+
+        def wait(self, refs, num_returns):
+            return [refs[0]], refs[1:]
+
+        def get(self, ref):
+            raise RayError("no GPU here")
+
+    monkeypatch.setattr(sweep_module, "import_ray", lambda: FakeRay())
+    args = ["sweep", "--out", str(tmp_path / "out"), "--tasks", "toy-bimodal", "--algos", "ogpo+", "--seeds", "0", "1",
+            "--set", "train.device=cuda"]
+    assert main(args) == 2
+    assert "on Ray (local, 1 CPU(s) and 0.25 GPU(s) per run)" in capsys.readouterr().out
+    assert requested == [{"num_cpus": 1, "num_gpus": 0.25}] * 3  # the BC start and both runs
+    requested.clear()
+    assert main([*args, "--gpus-per-run", "1"]) == 2 and {r["num_gpus"] for r in requested} == {1.0}

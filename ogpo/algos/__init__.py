@@ -42,8 +42,8 @@ ALGORITHMS: dict[str, AlgoInfo] = {
                      ("flow", "diffusion")),
     "qc": AlgoInfo(QC, "Q-chunking: BC flow on all replay, act and bootstrap by best-of-N under Q; paper: collapses "
                        "onto one mode and plateaus", ("flow", "diffusion")),
-    "dsrl": AlgoInfo(DSRL, "DSRL-NA: frozen GCP steered by a SAC policy over its initial noise; paper: cannot leave "
-                           "the base policy's support", ("flow", "diffusion")),
+    "dsrl": AlgoInfo(DSRL, "DSRL: frozen GCP steered by a SAC policy over its initial noise (dsrl.variant noise or "
+                           "na); paper: cannot leave the base policy's support", ("flow", "diffusion")),
     "expo": AlgoInfo(EXPO, "EXPO: BC base plus a bounded SAC edit, act by argmax Q over base and edited samples; "
                            "paper: expands the support only a little", ("flow", "diffusion")),
     "dppo": AlgoInfo(DPPO, "DPPO: on-policy PPO over env x denoising steps, V(s) critic and GAE; paper: needs fresh "

@@ -73,6 +73,11 @@ class Algorithm:
     not act with their EMA policy alone (best-of-N, noise or edit policies) are evaluated as they act.
     """
 
+    critic_grad_clip = 0.0
+    """Gradient-norm clip of the critic's TD steps; 0: none (DSRL's code clips at 1)."""
+    scores_action_chunks = True
+    """The critic scores (state, action chunk) pairs (the Q-vs-Monte-Carlo diagnostic needs it; DSRL's noise critic
+    scores noises)."""
     acts_with_policy_target = True
     """`act` samples the EMA policy (best-of-N under the critic when `actor.act_best_of_n` > 1) and evaluation
     samples a GCP alone (`train.eval_policy`), so a checkpoint's policy network reproduces the evaluated policy.
@@ -110,7 +115,7 @@ class Algorithm:
             return self
         return self.policy if self.cfg.train.eval_policy == "online" else self.policy_target
 
-    def observe(self, chunk: "ChunkSteps") -> None:
+    def observe(self, chunk: "ChunkSteps", replay: ReplayBuffer | None = None) -> None:
         """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
         learn from the replay buffer instead and ignore it. On-policy methods (DPPO) keep their rollouts here."""
 
@@ -190,6 +195,8 @@ class Algorithm:
         check_finite("critic loss", loss)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
+        if self.critic_grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.critic.parameters(), self.critic_grad_clip)
         self.critic_opt.step()
         ema_update(self.critic_target, self.critic, c.tau)
         return {"critic/loss": loss.detach(), "critic/q_mean": q.detach().mean(), "critic/target_mean": target.mean()}

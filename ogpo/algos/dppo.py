@@ -216,7 +216,7 @@ class DPPO(Algorithm):
     def rollout_full(self) -> bool:
         return self._stored >= self.cfg.dppo.rollout_steps * self.num_envs
 
-    def observe(self, chunk: ChunkSteps) -> None:
+    def observe(self, chunk: ChunkSteps, replay: ReplayBuffer | None = None) -> None:
         """Store each stepping env's chunk: its chain (from the preceding `act`), summed reward and end flags."""
         if self._pending is None:
             raise OGPOError("DPPO.observe got a chunk without a preceding act(obs, 'sde'): the rollout needs the "

@@ -1,24 +1,23 @@
-"""DSRL (diffusion steering, Wagenmaker et al.), noise-aliasing variant DSRL-NA.
+"""DSRL (diffusion steering, Wagenmaker et al.): the GCP is frozen, and a tanh-Gaussian SAC policy pi_W(w | s)
+picks its initial noise w in [-s, s]^D (s = `dsrl.noise_action_scale`); the executed chunk is a = GCP(s, w), the
+deterministic (ODE) denoising of w. pi_W maximises Q_W(s, w) - alpha * log pi_W(w|s), alpha auto-tuned to the
+target entropy (log-probs of the unscaled tanh noise, as SB3). Two variants (`dsrl.variant`):
 
-The GCP is frozen. A tanh-Gaussian SAC policy pi_W(w | s) picks the GCP's initial noise w in
-[-s, s]^D (s = `dsrl.noise_action_scale`), and the executed chunk is a = GCP(s, w), the deterministic (ODE)
-denoising of w. Two critics:
+- `noise` (DSRL's code, the authors' runs): the critic is Q_W(s, w) itself, trained by TD on the executed
+  transitions in noise space, (s, w, chunk reward, s' after the chunk, terminal), kept in a chunk buffer of
+  its own that `observe` fills; the chunk reward is the max of its steps' rewards (`dsrl.chunk_reward`, their
+  runner), the target y = R + gamma^H (1 - terminal) Q_W'(s', w'), w' ~ pi_W(s').
+- `na` (noise aliasing, DSRL-NA): an action critic Q_A(s, a) (the shared ensemble) trained by TD on replay
+  chunks, a' = GCP(s', w'), and a noise critic Q_W regressed head by head onto Q_A(s, GCP(s, w)) for random
+  noise w ~ N(0, I) clipped to the box on half of each batch and pi_W's own noise on the other half. It aliases
+  all noises that map to the same action, which lets Q_W learn from action-space data.
 
-- action critic Q_A(s, a) = the shared chunked ensemble, trained by TD on replay chunks; the next chunk is
-  a' = GCP(s', w'), w' ~ pi_W(s'), with SB3's soft backup (minus alpha * log pi_W(w'|s')) when
-  `dsrl.backup_entropy`;
-- noise critic Q_W(s, w), an ensemble of the same shape, regressed head by head onto Q_A(s, GCP(s, w)) for
-  random noise w ~ N(0, I) clipped to the box on half of each batch (DSRL's code uses only these) and pi_W's
-  own noise on the other half, so Q_W is also accurate where the actor queries it. It aliases all noises that
-  map to the same action, which is what lets Q_W be learnt from action-space data.
-
-Each actor update takes one distillation step, then one SAC step of pi_W (DSRL: 10 distillation steps per 20
-critic/actor steps): pi_W maximises Q_W(s, w) - alpha * log pi_W(w|s), alpha auto-tuned to the target entropy
-(DSRL: 0; log-probs of the unscaled tanh noise, as SB3). TD targets and the actor use the min over
-`dsrl.num_min_qs` randomly drawn heads (DSRL: min of 2 critics). DSRL's code
-runs 20 updates per env step (`--train.utd 20`), batch 256, lr 3e-4, tau 0.005, 3x2048 nets; here the SAC
-head has the critic's width and depth (`critic.hidden_dim`, `critic.num_layers`). The paper's verdict: the
-actions never leave the base policy's support, so DSRL only works where the base already covers good actions.
+TD targets and the actor use the min over `dsrl.num_min_qs` random heads, or with 0 every head by
+`critic.target_aggregation` (the authors: the mean of 10); `dsrl.backup_entropy` subtracts alpha log pi_W(w'|s')
+(SB3's soft backup; the authors' code has none). The authors ran 4 updates per chunk on square (1 per env step)
+with noise bound 1.0 and tau 0.05 (the task defaults), gradients clipped to norm 1 (`dsrl.grad_clip`), and
+evaluate with a draw of pi_W (`dsrl.eval_noise sample`). The paper's verdict: the actions never leave the base
+policy's support, so DSRL only works where the base already covers good actions.
 """
 
 from __future__ import annotations
@@ -28,8 +27,10 @@ from torch import Tensor
 
 from ogpo.algos.base import check_finite
 from ogpo.algos.sac import OffPolicyBaseline, SACTrainer, TanhGaussian, ensemble_value, select_heads
-from ogpo.buffers import ReplayBuffer
+from ogpo.buffers import ReplayBuffer, SequenceBatch, with_success_bonus
 from ogpo.critics import CriticEnsemble, critic_loss
+
+_CHUNK_FIELDS = ("obs", "noise", "reward", "bootstrap", "next_obs")
 
 
 class DSRL(OffPolicyBaseline):
@@ -40,14 +41,30 @@ class DSRL(OffPolicyBaseline):
         self.policy.requires_grad_(False)  # the base GCP never changes
         d, c = cfg.dsrl, cfg.critic
         dim = policy.chunk_dim
+        self.noise_space = d.variant == "noise"
         self.noise_policy = TanhGaussian(policy.obs_dim, dim, c.hidden_dim, c.num_layers, d.noise_action_scale,
                                          d.init_temperature).to(self.device)
-        self.sac = SACTrainer(self.noise_policy, d.sac_lr, d.target_entropy * dim)
-        self.noise_critic = CriticEnsemble(policy.obs_dim, dim, c).to(self.device)
-        self.noise_critic_opt = torch.optim.AdamW(self.noise_critic.parameters(), lr=c.lr, weight_decay=c.weight_decay,
-                                                  fused=True)
-        self.extra_modules.update(noise_policy=self.noise_policy, noise_critic=self.noise_critic)
-        self.extra_optimizers.update(noise_critic_opt=self.noise_critic_opt, **self.sac.optimizers("noise_policy"))
+        self.sac = SACTrainer(self.noise_policy, d.sac_lr, d.target_entropy * dim, grad_clip=d.grad_clip)
+        self.extra_modules["noise_policy"] = self.noise_policy
+        self.extra_optimizers.update(self.sac.optimizers("noise_policy"))
+        if self.noise_space:  # `critic` is Q_W(s, w): the noise has the chunk's size
+            self.critic_grad_clip = d.grad_clip
+            capacity = max(1, cfg.train.buffer_capacity // policy.horizon)
+            self.chunks = {k: torch.zeros((capacity, *shape), device=self.device) for k, shape in
+                           (("obs", (policy.obs_dim,)), ("noise", (dim,)), ("reward", ()), ("bootstrap", ()),
+                            ("next_obs", (policy.obs_dim,)))}
+            self.num_chunks = 0  # ever stored; slot = index % capacity
+            self._pending: tuple[Tensor, Tensor] | None = None
+        else:
+            self.noise_critic = CriticEnsemble(policy.obs_dim, dim, c).to(self.device)
+            self.noise_critic_opt = torch.optim.AdamW(self.noise_critic.parameters(), lr=c.lr,
+                                                      weight_decay=c.weight_decay, fused=True)
+            self.extra_modules["noise_critic"] = self.noise_critic
+            self.extra_optimizers["noise_critic_opt"] = self.noise_critic_opt
+
+    @property
+    def scores_action_chunks(self) -> bool:
+        return not self.noise_space
 
     @torch.no_grad()
     def steer(self, obs: Tensor, noise: Tensor) -> Tensor:
@@ -55,21 +72,85 @@ class DSRL(OffPolicyBaseline):
         return self.policy.denoise(obs, noise, "ode")
 
     @torch.no_grad()
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+        """GCP(s, w): w ~ pi_W(s) when exploring (`sde`); for `ode` (evaluation) a draw too, or with
+        `dsrl.eval_noise mode` pi_W's mode s*tanh(mu)."""
+        return self.steer(obs, self._noise(obs, mode, generator))
+
+    def _noise(self, obs: Tensor, mode: str, generator: torch.Generator | None) -> Tensor:
+        deterministic = mode == "ode" and self.cfg.dsrl.eval_noise == "mode"
+        return self.noise_policy(obs, deterministic=deterministic, generator=generator)[0]
+
+    @torch.no_grad()
     def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
-        """GCP(s, w): w ~ pi_W(s) when exploring (`sde`), w = its mode s*tanh(mu) for `ode` (greedy evaluation)."""
-        noise, _ = self.noise_policy(obs, deterministic=mode == "ode", generator=generator)
+        """As `sample`; in the noise variant the rollout's noises are kept for `observe`."""
+        noise = self._noise(obs, mode, generator)
+        if self.noise_space and mode == "sde":
+            self._pending = (obs.detach().clone(), noise.clone())
         return self.steer(obs, noise)
+
+    def observe(self, chunk, replay: ReplayBuffer | None = None) -> None:
+        """Noise variant: store each stepping env's executed chunk as one noise-space transition; its next state is
+        the replay buffer's (normalised) next observation of the chunk's last step."""
+        if not self.noise_space or self._pending is None:
+            return
+        obs, noise = self._pending
+        self._pending = None
+        stepped = torch.as_tensor(chunk.stepped, device=self.device)  # [H, n]
+        envs = stepped.any(0).nonzero().squeeze(1)
+        if len(envs) == 0:
+            return
+        bonus = with_success_bonus(chunk.rewards, chunk.success, chunk.terminated, self.cfg.train.success_bonus)
+        rewards = torch.as_tensor(bonus, device=self.device)[:, envs]  # [H, k]
+        valid = stepped[:, envs]
+        if self.cfg.dsrl.chunk_reward == "max":
+            reward = rewards.masked_fill(~valid, -torch.inf).max(0).values
+        else:
+            discounts = self.cfg.critic.discount ** torch.arange(len(rewards), device=self.device)
+            reward = (rewards * valid * discounts[:, None]).sum(0)
+        terminated = (torch.as_tensor(chunk.terminated, device=self.device)[:, envs] & valid).any(0)
+        steps = valid.sum(0)
+        bootstrap = self.cfg.critic.discount ** steps.float() * (~terminated).float()
+        last = (replay.count[envs] - 1) % replay.row_capacity
+        slots = (self.num_chunks + torch.arange(len(envs), device=self.device)) % len(self.chunks["obs"])
+        new = {"obs": obs[envs], "noise": noise[envs], "reward": reward, "bootstrap": bootstrap,
+               "next_obs": replay.next_obs[envs, last]}
+        for k in _CHUNK_FIELDS:
+            self.chunks[k][slots] = new[k]
+        self.num_chunks += len(envs)
 
     def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
         d = self.cfg.dsrl
         noise, log_prob = self.noise_policy(next_obs)
-        q = self.critic_target(next_obs, self.steer(next_obs, noise))  # [M, B]
+        if self.noise_space:
+            q = self.critic_target(next_obs, noise)  # [M, B]
+        else:
+            q = self.critic_target(next_obs, self.steer(next_obs, noise))
         if d.backup_entropy:
             q = q - self.noise_policy.alpha * log_prob  # the same shift on every head
         return select_heads(q, d.num_min_qs, self.cfg.critic.target_aggregation)
 
+    def sample_chunks(self, batch_size: int) -> SequenceBatch:
+        """Uniformly drawn noise-space transitions as a TD batch (actions = the noises)."""
+        index = torch.randint(min(self.num_chunks, len(self.chunks["obs"])), (batch_size,), device=self.device)
+        c = {k: v[index] for k, v in self.chunks.items()}
+        horizon = torch.full((batch_size,), self.policy.horizon, device=self.device)
+        return SequenceBatch(c["obs"], c["noise"], c["reward"], c["bootstrap"], c["next_obs"], horizon)
+
+    def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:
+        if self.noise_space and self.num_chunks < self.cfg.critic.batch_size:
+            return {}  # not a batch of executed chunks yet
+        return super().update(replay)
+
+    def update_critic(self, replay: ReplayBuffer) -> dict[str, Tensor]:
+        if not self.noise_space:
+            return super().update_critic(replay)
+        metrics = self.td_step(self.sample_chunks(self.cfg.critic.batch_size))
+        self.critic_updates += 1
+        return metrics
+
     def distill_noise_critic(self, obs: Tensor) -> dict[str, Tensor]:
-        """Regress Q_W(s, w) onto Q_A(s, GCP(s, w)) per head, for random noise and for pi_W's noise."""
+        """NA: regress Q_W(s, w) onto Q_A(s, GCP(s, w)) per head, for random noise and for pi_W's noise."""
         scale = self.cfg.dsrl.noise_action_scale
         half = len(obs) // 2
         with torch.no_grad():
@@ -87,9 +168,28 @@ class DSRL(OffPolicyBaseline):
 
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
         d = self.cfg.dsrl
-        obs = replay.sample_obs(self.cfg.actor.num_states)
-        stats = self.distill_noise_critic(obs)
+        if self.noise_space:
+            obs, stats, noise_critic = self.sample_chunks(self.cfg.actor.num_states).obs, {}, self.critic
+        else:
+            obs = replay.sample_obs(self.cfg.actor.num_states)
+            stats, noise_critic = self.distill_noise_critic(obs), self.noise_critic
         stats.update(self.sac.update(obs, lambda noise: ensemble_value(
-            self.noise_critic(obs, noise), d.num_min_qs, self.cfg.critic.target_aggregation)))
+            noise_critic(obs, noise), d.num_min_qs, self.cfg.critic.target_aggregation)))
         self.actor_updates += 1
         return stats
+
+    def state_dict(self) -> dict:
+        state = super().state_dict()
+        if self.noise_space:  # the chunk buffer is training data: a resumed run needs it
+            used = min(self.num_chunks, len(self.chunks["obs"]))
+            state["chunks"] = {k: v[:used].clone() for k, v in self.chunks.items()}
+            state["counters"]["num_chunks"] = self.num_chunks
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        if self.noise_space:
+            self.num_chunks = int(state["counters"]["num_chunks"])
+            for k, v in state["chunks"].items():
+                self.chunks[k][:len(v)] = v.to(self.device)
+            self._pending = None

@@ -88,10 +88,13 @@ class SACTrainer:
     """One SAC actor step, max_pi E[Q(x, a) - alpha * log pi(a|x)], and one temperature step towards the target
     entropy (loss -log_alpha * (log pi + H_target), SB3), each with its own Adam."""
 
-    def __init__(self, head: TanhGaussian, lr: float, target_entropy: float, log_prob_shift: float = 0.0):
+    def __init__(self, head: TanhGaussian, lr: float, target_entropy: float, log_prob_shift: float = 0.0,
+                 grad_clip: float = 0.0):
         """`log_prob_shift` is added to the head's log-probs (of tanh(u)) in the temperature loss: -D*log(scale)
-        targets the entropy of the scaled action instead (EXPO's code)."""
+        targets the entropy of the scaled action instead (EXPO's code). `grad_clip` > 0 clips the actor's
+        gradient norm (DSRL's code: 1)."""
         self.head, self.target_entropy, self.log_prob_shift = head, target_entropy, log_prob_shift
+        self.grad_clip = grad_clip
         self.actor_opt = torch.optim.Adam(head.actor_parameters(), lr=lr, fused=True)
         self.temperature_opt = torch.optim.Adam([head.log_alpha], lr=lr)
 
@@ -104,6 +107,8 @@ class SACTrainer:
         check_finite("SAC actor loss", actor_loss)
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward(inputs=self.head.actor_parameters())  # no gradient into the critic that scored it
+        if self.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.head.actor_parameters(), self.grad_clip)
         self.actor_opt.step()
         temperature_loss = -(self.head.log_alpha * (log_prob.detach() + self.log_prob_shift + self.target_entropy)).mean()
         self.temperature_opt.zero_grad(set_to_none=True)

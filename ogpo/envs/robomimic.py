@@ -212,12 +212,15 @@ def _both(values: dict) -> dict:
 # The baselines' launch scripts (OGPO_public scripts/<method>/{square,toolhang,transport}.sh) where they differ from
 # the method's defaults; lift and can have no scripts and take square's. CPU runs keep EXPO at one full update per
 # env step (ALGO_PRESET_SCALES) and the cpu preset's network sizes.
-_SQUARE_LIKE = {"qc": _both({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}}}
+_SQUARE_LIKE = {"qc": _both({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}},
+                "dsrl": _both({"dsrl.noise_action_scale": 1.0, "critic.tau": 0.05, "train.utd": 1.0})}
 _ALGO_DEFAULTS = {
     "lift": _SQUARE_LIKE, "can": _SQUARE_LIKE, "square": _SQUARE_LIKE,
     "tool_hang": {"qc": {"paper": {"critic.tau": 0.05, "critic.num_layers": 5}, "cpu": {"critic.tau": 0.05}},
-                  "expo": {"paper": {"train.warmup_env_steps": 40_000}}},
-    "transport": {},
+                  "expo": {"paper": {"train.warmup_env_steps": 40_000}},
+                  "dsrl": {"paper": {"critic.tau": 0.05, "train.utd": 0.5, "train.warmup_env_steps": 40_000},
+                           "cpu": {"critic.tau": 0.05}}},
+    "transport": {"dsrl": {"paper": {"train.utd": 2.5}}},
 }
 
 

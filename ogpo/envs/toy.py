@@ -163,4 +163,8 @@ register(Task(
     # The actor's learning rate, warm-up and EMA are the preset's (paper: 4.5e-5, 2000 updates, 0.005; cpu: 1e-4,
     # 200, 0.02), so the toy tests the method as specified; it used to run 3e-4, 50 and 0.05, with which plain
     # OGPO collapsed.
+    # DSRL keeps the toy's UTD with its square script's tau 0.05. Measured at 4k env steps (BC 0.25 on 32 episodes):
+    # 0.50 so; at the cpu preset's 1 update per env step with tau 0.005 it fell to 0.03 (also with a target entropy of
+    # 0), and with a soft backup and the min of 2 heads added it reached 0.34.
+    algo_defaults={"dsrl": {preset: {"train.utd": 0.25, "critic.tau": 0.05} for preset in ("cpu", "paper")}},
 ))

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from ogpo import OGPOError
 from ogpo.algos import Algorithm, make_algorithm
+from ogpo.buffers import with_success_bonus
 from ogpo.config import RunConfig
 from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
@@ -23,11 +24,6 @@ from ogpo.normalization import Normalizer
 from ogpo.policies import GenerativePolicy, make_policy
 from ogpo.train.checkpoint import load_checkpoint
 from ogpo.video import VideoRequest
-
-
-def with_success_bonus(rewards: np.ndarray, success: np.ndarray, terminated: np.ndarray, bonus: float) -> np.ndarray:
-    """Rewards with `bonus` added on the steps where success ends the episode (`train.success_bonus`)."""
-    return (rewards + bonus * (success & terminated)).astype(rewards.dtype) if bonus else rewards
 
 
 def discounted_returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:

@@ -23,7 +23,7 @@ from tqdm import tqdm
 
 from ogpo import Interrupted, OGPOError
 from ogpo.algos import NonFiniteLossError, make_algorithm, pretrains_critic_offline
-from ogpo.buffers import ReplayBuffer
+from ogpo.buffers import ReplayBuffer, with_success_bonus
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.registry import task_from_metadata
@@ -32,7 +32,7 @@ from ogpo.normalization import Normalizer
 from ogpo.policies import make_policy
 from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
-from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs, with_success_bonus
+from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs
 from ogpo.critics import aggregate
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
 from ogpo.utils import StopSignals, rng_state, seed_everything, set_rng_state, task_metadata
@@ -172,7 +172,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
 
     def run_eval() -> dict:
         probe = None
-        if hasattr(algo, "critic"):  # the Q-vs-Monte-Carlo diagnostic of the target critic (DPPO has none)
+        if hasattr(algo, "critic") and algo.scores_action_chunks:  # Q vs Monte Carlo (DPPO has no Q; DSRL's is Q(s, w))
             how = cfg.critic.target_aggregation
             probe = ValueProbe(lambda obs, chunks: aggregate(algo.critic_target(obs, chunks), how),
                                cfg.critic.discount, t.success_bonus)
@@ -264,7 +264,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
             timing["sim"] += time.perf_counter() - tick
             add_chunk(replay, chunk, normalizer, device, t.success_bonus)
-            algo.observe(chunk)
+            algo.observe(chunk, replay)
             steps = chunk.num_steps
             timing["steps"] += steps
             state.env_steps += steps
