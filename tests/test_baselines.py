@@ -259,8 +259,12 @@ def test_dsrl_actions_are_the_gcp_of_bounded_noise(scale):
             assert noise.abs().max() > 0.5 * scale  # the bound is used, not just respected
 
 
-def test_dsrl_td_target_uses_the_gcp_of_policy_noise_with_a_soft_backup():
-    algo = tiny_algo("dsrl", **NA, **{"dsrl.backup_entropy": True, "dsrl.num_min_qs": 2})
+@pytest.mark.parametrize("variant", ["noise", "na"])
+def test_dsrl_td_target(variant):
+    # noise (DSRL's code): Q_W' at w' ~ pi_W(s'), every head by the mean, no soft backup; na with a soft backup and
+    # the min of 2 heads: Q_A' at GCP(s', w') minus alpha log pi_W(w'|s')
+    soft = {**NA, "dsrl.backup_entropy": True, "dsrl.num_min_qs": 2}
+    algo = tiny_algo("dsrl", **({} if variant == "noise" else soft))
     algo.update(filled_replay(24, capacity=64, random_ends=True))
     next_obs = torch.randn(6, 1)
     torch.manual_seed(4)
@@ -268,11 +272,13 @@ def test_dsrl_td_target_uses_the_gcp_of_policy_noise_with_a_soft_backup():
     torch.manual_seed(4)
     with torch.no_grad():
         noise, log_prob = algo.noise_policy(next_obs)
-        expected = algo.critic_target(next_obs, algo.policy.denoise(next_obs, noise, "ode")) - algo.noise_policy.alpha * log_prob
-        expected, expected_how = select_heads(expected, algo.cfg.dsrl.num_min_qs, "mean")
+        if variant == "noise":
+            expected, expected_how = algo.critic_target(next_obs, noise), "mean"
+        else:
+            shifted = algo.critic_target(next_obs, algo.policy.denoise(next_obs, noise, "ode")) - algo.noise_policy.alpha * log_prob
+            expected, expected_how = select_heads(shifted, 2, "mean")
     torch.testing.assert_close(q, expected)
-    assert how == expected_how == "min"
-    assert q.shape == (2, 6)
+    assert how == expected_how and q.shape == ((3 if variant == "noise" else 2), 6)
 
 
 def test_dsrl_noise_critic_distils_the_action_critic():
@@ -525,20 +531,12 @@ def test_dsrl_noise_variant_stores_executed_chunks_in_noise_space():
     envs.close()
 
 
-def test_dsrl_noise_variant_td_target_is_its_noise_critic_at_policy_noise():
+def test_dsrl_noise_variant_learns_from_its_own_chunks_with_clipped_gradients():
     algo = tiny_algo("dsrl")
     assert algo.noise_space and not algo.scores_action_chunks and algo.critic_grad_clip == 1.0
-    next_obs = torch.randn(6, 1)
-    torch.manual_seed(4)
-    q, how = algo.target_next_q(next_obs)
-    torch.manual_seed(4)
-    with torch.no_grad():
-        noise, _ = algo.noise_policy(next_obs)
-        expected = algo.critic_target(next_obs, noise)  # no soft backup, every head, mean (DSRL's code)
-    assert torch.equal(q, expected) and how == "mean"
     batch = algo.sample_chunks(16)
     assert batch.actions.shape == (16, algo.policy.chunk_dim) and (batch.length == algo.horizon).all()
-    assert tiny_algo("dsrl", **{"dsrl.num_min_qs": 0}).update(filled_replay(4, capacity=8))  # its own data
+    assert tiny_algo("dsrl").update(filled_replay(4, capacity=8))  # its own data, not the replay's
 
 
 def test_dsrl_evaluation_draws_the_noise_policy_or_takes_its_mode():

@@ -272,8 +272,6 @@ def test_cuda_runs_request_a_share_of_a_gpu_from_ray(tmp_path, monkeypatch, caps
             return True
 
         def remote(self, num_cpus):
-            ray = self
-
             class Task:
                 def options(self, **resources):
                     requested.append({"num_cpus": num_cpus, **resources})
