@@ -124,6 +124,15 @@ def cmd_eval(args) -> dict:
     return out
 
 
+def cmd_analyze(args) -> dict:
+    from ogpo.analysis import analyze
+
+    result = analyze(args.runs, Path(args.out), Path(args.bc) if args.bc else None,
+                     Path(args.states) if args.states else None, args.num_states, args.samples, args.embedding, args.seed)
+    print(json.dumps({"out": args.out, "stages": [(s["run"], s["stage"]) for s in result["stages"]]}))
+    return result
+
+
 def cmd_config(args) -> str:
     from ogpo.config import build_config, to_toml
 
@@ -257,6 +266,17 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--metric", default="eval", choices=("eval", "eval_acting"),
                    help="evaluation to report: eval (train.eval_policy's ODE) or eval_acting (the rollout acting rule)")
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("analyze", help="how fine-tuning moved the action distribution against the critic (paper section 6)")
+    p.add_argument("--runs", nargs="+", required=True, help="fine-tuning run directories of one task (the first run's critic is the reference)")
+    p.add_argument("--out", required=True, help="folder for the figures, report.md and analysis.json")
+    p.add_argument("--bc", help="the BC run they started from (default: recorded in the runs, or a sweep's <task>/bc)")
+    p.add_argument("--states", help=".npy of raw observations [K, O] to analyse (default: the most disputed demo states)")
+    p.add_argument("--num-states", type=int, default=4, help="critical states picked when --states is not given")
+    p.add_argument("--samples", type=int, default=256, help="action chunks drawn per state and stage")
+    p.add_argument("--embedding", default="pca", choices=("pca", "umap"), help="pca (default; the gradient arrow) or umap")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("sweep", help="a grid of tasks x methods x seeds from one shared BC start per task (Ray)")
     p.add_argument("--out", required=True, help="sweep directory")

@@ -23,7 +23,8 @@ final return >= BC return (it cannot fall below its base; measured it improves t
 Measured at the authors' recipe (best-of-N 8 acting, extra success-buffer critic updates; BC start: success
 0.25, return -92.9; `pytest -s` prints them): ogpo 0.44 / -88.6, ogpo+ 0.50 / -88.5, ogpo+ca 0.53 / -88.4, awr
 (one-sample acting, below) 0.44 / -85.4, fpo 0.47 / -90.7, calql 0.375 / -85.3, wsrl 0.50 / -83.6, dppo 0.44 /
--85.4 (at 20k steps), dsrl 0.875 / -57.7 hold the claim. Before the recipe (one SDE sample per chunk, actor lr
+-85.4 (at 20k steps), dsrl 0.50 / -82.2 (the authors' noise-space variant, at the toy's UTD 0.25 and tau
+0.05: toy-pointmaze's DSRL defaults; the noise-aliasing variant measured 0.875 / -57.7) hold the claim. Before the recipe (one SDE sample per chunk, actor lr
 3e-4 and EMA 0.05 for this toy), from a BC start of 0.375: ogpo+ 0.72, awr 0.84.
 - `awr` acts with one SDE sample (`actor.act_best_of_n 1`): with best-of-N acting it reached only 0.34 at 4k
   env steps and fell to 0.06 at 8k.
@@ -88,8 +89,11 @@ def mode_fractions(actions: np.ndarray) -> tuple[float, float]:
 
 
 def test_qc_concentrates_on_one_mode_of_bimodal(tmp_path):
-    """Measured: BC start 47% / 53% of actions left / right of x = 0, 9% / 13% near the left / right optimum;
-    QC after 800 env steps: 0% / 100% near them (value 0.97)."""
+    """Measured: BC start 47% / 53% of actions left / right of x = 0, 9% / 13% near the left / right optimum.
+    QC after 800 env steps, at its authors' settings (critic first trained by TD on the demonstrations, which
+    cover both sides): 18.5% / 81.5% near them, 6.9% / 93.1% after 1600 steps; without that critic pretraining
+    (`qc.critic_pretrain_steps 0`, ogpo's QC before the baselines issue) 0% / 100% at 800. The demo-trained
+    critic slows the collapse onto one mode but does not prevent it."""
     # Its acting rule is what concentrates (qc.evaluate best_of_n); its critic first learns on the demonstrations.
     cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides={**BIMODAL, "qc.evaluate": "best_of_n"})
     demos = get_task("toy-bimodal").expert(1000, 0)
@@ -100,8 +104,8 @@ def test_qc_concentrates_on_one_mode_of_bimodal(tmp_path):
     assert 0.35 < (bc[:, 0] < 0).mean() < 0.65 and (bimodal_reward(bc) >= SUCCESS_REWARD).mean() < 0.25
     bc_left, bc_right = mode_fractions(bc)
     left, right = mode_fractions(qc)
-    # QC: >= 90% of its greedy actions at ONE optimum, (almost) none at the other.
-    assert max(left, right) > 0.9 and min(left, right) < 0.05, (left, right)
+    # QC: most of its greedy actions at ONE optimum, several times fewer at the other.
+    assert max(left, right) > 0.75 and max(left, right) > 4 * min(left, right), (left, right)
     assert abs(left - right) > abs(bc_left - bc_right) + 0.5
     assert bimodal_reward(qc).mean() > bimodal_reward(bc).mean()  # it found an optimum, just one
 

@@ -165,6 +165,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
 
     meta_base = {"kind": "finetune", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
                  "task": task_metadata(task),
+                 "init_checkpoint": meta.get("init_checkpoint") if resume else str(Path(init_checkpoint).resolve()),
                  "acting_policy": acting_policy_name(algo)}
 
     eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers, t.env_fault_limit,
