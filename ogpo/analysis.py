@@ -65,9 +65,10 @@ def pca_embed(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return (points - mean) @ components.T, mean, components
 
 
-def count_clusters(points: np.ndarray, max_k: int = 4, gap: float = 3.0, seed: int = 0) -> int:
+def count_clusters(points: np.ndarray, max_k: int = 4, gap: float = 3.0, min_share: float = 0.1, seed: int = 0) -> int:
     """How many well-separated clusters points [N, d] form: the largest k <= max_k whose k-means centres are all
-    more than `gap` within-cluster standard deviations apart (1 if none is)."""
+    more than `gap` within-cluster standard deviations apart, each cluster holding at least `min_share` of the
+    points (1 if no k does)."""
     rng = np.random.default_rng(seed)
     best = 1
     for k in range(2, max_k + 1):
@@ -77,7 +78,7 @@ def count_clusters(points: np.ndarray, max_k: int = 4, gap: float = 3.0, seed: i
             centres = np.stack([points[labels == j].mean(0) if (labels == j).any() else centres[j] for j in range(k)])
         spread = math.sqrt(np.mean(((points - centres[labels]) ** 2).sum(-1)))
         apart = min(np.linalg.norm(centres[i] - centres[j]) for i in range(k) for j in range(i + 1, k))
-        if apart > gap * max(spread, 1e-9):
+        if apart > gap * max(spread, 1e-9) and np.bincount(labels, minlength=k).min() >= min_share * len(points):
             best = k
     return best
 
@@ -182,6 +183,7 @@ def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Pa
         raw = np.load(states_file).astype(np.float32)
     else:
         raw = candidate_states(plan[0].path, task)
+    raw = np.unique(raw, axis=0)  # a task whose states repeat (toy-bimodal has one) is analysed once per state
     obs = normalizer.obs(raw)
     if states_file is None:
         with torch.no_grad():
@@ -265,7 +267,7 @@ def trajectory_diversity(plan: list[Stage], task, path: Path, seed: int, episode
             running = np.flatnonzero(envs.running)
             actions = np.zeros((envs.num_envs, policy.horizon, task.act_dim), np.float32)
             with torch.no_grad():
-                actions[running] = normalizer.actions_to_env(policy.sample(normalizer.obs(envs.obs[running]), "sde",
+                actions[running] = normalizer.actions_to_env(policy.sample(normalizer.obs(envs.obs[running]), "ode",
                                                                            generator))
             chunk = envs.step_chunk(actions)
             for i in running:
@@ -314,19 +316,24 @@ def plot_embedding(chunks: Tensor, gradient: Tensor, plan: list[Stage], path: Pa
     markers = {"bc": "o", "mid": "^", "end": "s"}
     for k, ax in enumerate(axes[0]):
         points = chunks[:, k].reshape(-1, chunks.shape[-1]).numpy()
-        coords, mean, components = pca_embed(points)
+        if points.shape[1] == 2:  # a 2-D action chunk (toy-bimodal) is drawn as it is
+            coords, components, method = points, np.eye(2), "action"
+        else:
+            coords, _, components = pca_embed(points)
         if method == "umap":
             coords = umap_embed(points)
         coords = coords.reshape(len(plan), -1, 2)
         for s, (stage, colour) in enumerate(zip(plan, _colours(plan))):
             ax.scatter(coords[s, :, 0], coords[s, :, 1], s=4, alpha=0.4, color=colour, marker=markers[stage.stage],
                        label=f"{stage.run} {stage.stage}")
-        if method == "pca":  # the mean critic-gradient direction, projected (PCA is linear)
+        if method != "umap":  # the mean critic-gradient direction, projected (PCA is linear), from the samples' centre
             arrow = components @ (gradient[k].numpy() / max(float(gradient[k].norm()), 1e-12))
-            scale = 0.4 * float(np.abs(coords).max())
-            ax.annotate("", xy=tuple(arrow * scale), xytext=(0, 0), arrowprops=dict(arrowstyle="->", lw=2))
-        ax.set_title(f"state {k}: {method.upper()}" + (" (arrow: mean dQ/da)" if method == "pca" else ""), fontsize=9)
-    axes[0, 0].legend(fontsize=6, markerscale=3)
+            centre = coords.reshape(-1, 2).mean(0)
+            scale = 0.35 * float(np.ptp(coords.reshape(-1, 2), 0).min())
+            ax.annotate("", xy=tuple(centre + arrow * scale), xytext=tuple(centre), zorder=5,
+                        arrowprops=dict(arrowstyle="-|>", lw=2.5, color="black"))
+        ax.set_title(f"state {k}: {method}" + (" (arrow: mean dQ/da)" if method != "umap" else ""), fontsize=9)
+    axes[0, -1].legend(fontsize=6, markerscale=3, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
