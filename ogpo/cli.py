@@ -57,6 +57,16 @@ def cmd_tasks(args) -> None:
         print(f"{'':<46}demos: {task.demo_source}")
         if task.datasets:
             print(f"{'':<46}data sets (under a root passed to --demos): {', '.join(task.datasets)}")
+        if args.show_defaults:
+            for preset, values in task.defaults.items():
+                print(f"{'':<46}defaults ({preset}): {_settings(values)}")
+            for algo, by_preset in task.algo_defaults.items():
+                for preset, values in by_preset.items():
+                    print(f"{'':<46}--algo {algo} ({preset}): {_settings(values)}")
+
+
+def _settings(values: dict) -> str:
+    return ", ".join(f"{key}={value}" for key, value in values.items()) or "none"
 
 
 def cmd_algos(args) -> None:
@@ -182,7 +192,10 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    sub.add_parser("tasks", help="list registered tasks").set_defaults(func=cmd_tasks)
+    p = sub.add_parser("tasks", help="list registered tasks")
+    p.add_argument("--show-defaults", action="store_true",
+                   help="also print each task's config defaults per preset, and per method where its launch script differs")
+    p.set_defaults(func=cmd_tasks)
     sub.add_parser("algos", help="list fine-tuning methods").set_defaults(func=cmd_algos)
 
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations, written in the suite's own format")

@@ -546,3 +546,13 @@ def test_dsrl_evaluation_draws_the_noise_policy_or_takes_its_mode():
     assert not torch.equal(*draws)  # the authors evaluate a draw of pi_W
     greedy = [mode.sample(obs, "ode", torch.Generator().manual_seed(s)) for s in (1, 2)]
     assert torch.equal(*greedy)
+
+
+def test_ogpo_tasks_shows_each_tasks_defaults_per_preset_and_method(capsys):
+    from ogpo.cli import main
+
+    assert main(["tasks", "--show-defaults"]) == 0
+    out = capsys.readouterr().out
+    assert "--algo qc (paper): qc.best_of_n=8, qc.clone=success" in out
+    assert "--algo dsrl (cpu): train.utd=0.25, critic.tau=0.05" in out  # toy-pointmaze's DSRL
+    assert "defaults (cpu): pretrain.eval_every=100" in out
