@@ -206,12 +206,19 @@ def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Pa
                             for k in range(len(obs))])
     shares = [[variance_split(chunks[s, k].numpy(), gradient[k].numpy()) for k in range(len(obs))]
               for s in range(len(plan))]
-    result = {"task": task.name, "critic": str(reference_path),
+    import os
+
+    root = Path(os.path.commonpath([str(s.path.resolve()) for s in plan]))
+
+    def shown(path: Path) -> str:  # relative to the runs' common folder, so results move with it
+        return str(path.resolve().relative_to(root))
+
+    result = {"task": task.name, "root": root.name, "critic": shown(reference_path),
               "states": len(obs), "samples": samples, "stages": []}
     for s, stage in enumerate(plan):
         along = [a for a, _ in shares[s]]
         result["stages"].append({
-            "run": stage.run, "stage": stage.stage, "checkpoint": str(stage.path),
+            "run": stage.run, "stage": stage.stage, "checkpoint": shown(stage.path),
             "variance_along_gradient": float(np.mean(along)), "variance_orthogonal": float(1 - np.mean(along)),
             "total_variance": float(np.mean([chunks[s, k].var(0).sum().item() for k in range(len(obs))])),
             "q_mean": float(values[s].mean()), "q_std": float(values[s].std()),
