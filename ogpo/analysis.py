@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -206,8 +207,6 @@ def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Pa
                             for k in range(len(obs))])
     shares = [[variance_split(chunks[s, k].numpy(), gradient[k].numpy()) for k in range(len(obs))]
               for s in range(len(plan))]
-    import os
-
     root = Path(os.path.commonpath([str(s.path.resolve()) for s in plan]))
 
     def shown(path: Path) -> str:  # relative to the runs' common folder, so results move with it
