@@ -307,7 +307,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
                    help="Ray GPUs per run with train.device cuda (default 0.25: four runs share a GPU; CPU runs ask none)")
     p.add_argument("--dry-run", action="store_true", help="print the grid and what each run would do")
     p.add_argument("--retry-failed", action="store_true",
-                   help="rerun only the runs whose last try failed (as SWEEP_DIR/sweep_state.json records)")
+                   help="also rerun the runs whose last try failed (as SWEEP_DIR/sweep_state.json records); the "
+                        "others are skipped or resumed as by a plain rerun")
     p.set_defaults(func=cmd_sweep)
     return parser
 

@@ -247,8 +247,8 @@ class Job:
     spec: RunSpec
     path: Path
     action: str
-    """skip (finished), resume (from a checkpoint), restart (died before its first checkpoint), start, held (failed
-    before, not rerun without --retry-failed) or wait (not failed, left alone by --retry-failed)."""
+    """skip (finished), resume (from a checkpoint), restart (died before its first checkpoint), start or held (failed
+    before, not rerun without --retry-failed)."""
     checkpoint_steps: int | None = None
     """Env steps of the latest checkpoint."""
     error: str | None = None
@@ -313,14 +313,13 @@ def record_outcome(out: Path, outcome: "Outcome") -> None:
 
 def plan_job(spec: RunSpec, out: Path, state: dict | None = None, retry_failed: bool = False) -> Job:
     """What a run directory needs: its latest checkpoint's metadata says whether the loop completed, the sweep's
-    state file whether its last try failed (rerun only with `retry_failed`, which leaves the others alone)."""
+    state file whether its last try failed (rerun only with `retry_failed`; the others are planned the same either
+    way, as Ray Tune's resume_errored adds errored trials to the unfinished ones it resumes)."""
     path = spec.path(out)
     record = (state or {"runs": {}})["runs"].get(str(path.relative_to(out)), {})
     failed = record.get("status") == "failed"
     if failed and not retry_failed:
         return Job(spec, path, "held", error=record.get("error"))
-    if retry_failed and not failed:
-        return Job(spec, path, "wait")
     if (path / "sweep.json").exists():
         stored = json.loads((path / "sweep.json").read_text())["overrides"]
         if stored != spec.overrides:
@@ -393,7 +392,7 @@ class BCResult:
 class Outcome:
     job: Job
     status: str
-    """skipped, finished, failed, pending (left alone by --retry-failed) or interrupted (stopped on a signal)."""
+    """skipped, finished, failed or interrupted (stopped on a signal)."""
     message: str = ""
     env_steps: int | None = None
     final_success: float | None = None
@@ -451,11 +450,9 @@ def execute(job: Job, bc: BCResult, preset: str, extra: dict, progress: bool = F
 
 
 def not_run(job: Job) -> Outcome:
-    """A run the sweep leaves alone: skip (finished), held (failed before) or wait (--retry-failed)."""
+    """A run the sweep leaves alone: skip (finished) or held (failed before)."""
     if job.action == "held":
         return Outcome(job, "failed", f"failed before: {job.error}; rerun it with --retry-failed")
-    if job.action == "wait":
-        return Outcome(job, "pending", "not failed: --retry-failed reruns failed runs only")
     return skipped(job)
 
 
@@ -481,7 +478,7 @@ def start_line(job: Job) -> str:
 
 def outcome_line(outcome: Outcome) -> str:
     where = outcome.job.spec.describe()
-    if outcome.status in ("failed", "pending", "interrupted"):
+    if outcome.status in ("failed", "interrupted"):
         return f"{where}: {outcome.status} ({outcome.message})"
     detail = f"final success {outcome.final_success:.3f} at {outcome.env_steps} env steps"
     if outcome.status == "skipped":
@@ -502,7 +499,7 @@ def plan_lines(plan: Plan) -> list[str]:
                 "rebuild": "rebuild (the last attempt did not finish)"}
     run_words = {"skip": "skip (finished)", "resume": "resume from env step {}", "start": "start",
                  "restart": "start again (died before its first checkpoint)",
-                 "held": "leave failed (pass --retry-failed to rerun it)", "wait": "leave alone (not failed)"}
+                 "held": "leave failed (pass --retry-failed to rerun it)"}
     lines = [f"{s.task} bc: {bc_words[s.action]} -> {s.path}" for s in plan.starts]
     lines += [f"{j.spec.describe()}: {run_words[j.action].format(j.checkpoint_steps)} -> {j.path}" for j in plan.jobs]
     return lines
@@ -531,7 +528,7 @@ def import_ray():
     return ray
 
 
-NOT_RUN = ("skip", "held", "wait")
+NOT_RUN = ("skip", "held")
 
 
 def run_local(plan: Plan, grid: Grid, out: Path) -> list[Outcome]:
@@ -633,7 +630,7 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
     outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run)
     print(summary_table(outcomes))
     counts = {status: sum(o.status == status for o in outcomes)
-              for status in ("finished", "skipped", "failed", "pending", "interrupted")}
+              for status in ("finished", "skipped", "failed", "interrupted")}
     print(", ".join(f"{n} {status}" for status, n in counts.items()))
     return outcomes
 

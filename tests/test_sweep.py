@@ -92,7 +92,7 @@ def test_local_grid_writes_one_run_dir_per_cell_from_one_shared_bc(local_sweep):
     for seed in (0, 1):  # one BC start: both OGPO+ labels evaluate the same policy at env step 0
         assert rows(task / f"ogpo+/seed{seed}")[0] == rows(task / f"ogpo+/bon/seed{seed}")[0]
     assert run_lines(text) == {run: ["started", "finished"] for run in RUNS}
-    assert "6 finished, 0 skipped, 0 failed, 0 pending, 0 interrupted" in text
+    assert "6 finished, 0 skipped, 0 failed, 0 interrupted" in text
 
 
 def test_rerun_skips_every_finished_run(local_sweep, capsys):
@@ -172,7 +172,7 @@ def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatc
     state = json.loads((tmp_path / "out" / "sweep_state.json").read_text())["runs"]
     assert state["toy-bimodal/ogpo+/seed0"]["status"] == "failed" and "boom" in state["toy-bimodal/ogpo+/seed0"]["error"]
     assert state["toy-bimodal/ogpo+/seed1"]["status"] == "finished"
-    # A plain rerun leaves the failed run failed (and says how to rerun it); --retry-failed reruns only it.
+    # A plain rerun leaves the failed run failed (and says how to rerun it); --retry-failed reruns it too.
     monkeypatch.setattr(sweep, "finetune", real)
     more = [*args[:args.index("--seeds") + 1], "0", "1", "2", *args[args.index("--seeds") + 3:]]
     assert main(more) == 2
@@ -180,11 +180,11 @@ def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatc
     assert run_lines(out) == {"ogpo+/seed0": ["failed"], "ogpo+/seed1": ["skipped"], "ogpo+/seed2": ["started", "finished"]}
     assert "rerun it with --retry-failed" in out and "with --retry-failed reruns the failed ones" in err
     assert main([*more, "--retry-failed", "--dry-run"]) == 0
-    assert "seed2: leave alone (not failed)" in capsys.readouterr().out
+    assert "seed2: skip (finished)" in capsys.readouterr().out
     assert main([*more, "--retry-failed"]) == 0
     out, _ = capsys.readouterr()
-    assert run_lines(out) == {"ogpo+/seed0": ["started", "finished"], "ogpo+/seed1": ["pending"],
-                              "ogpo+/seed2": ["pending"]}
+    assert run_lines(out) == {"ogpo+/seed0": ["started", "finished"], "ogpo+/seed1": ["skipped"],
+                              "ogpo+/seed2": ["skipped"]}
     assert json.loads((tmp_path / "out" / "sweep_state.json").read_text())["runs"]["toy-bimodal/ogpo+/seed0"]["status"] == "finished"
 
 
