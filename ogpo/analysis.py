@@ -193,8 +193,8 @@ def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Pa
         obs = obs[disagreement.argsort(descending=True)[:num_states]]
     # Samples [S, K, N, D] of every stage at every critical state.
     drawn = []
-    for stage in plan:
-        policy, _, _ = load_acting_policy(stage.path)
+    for index, stage in enumerate(plan):
+        policy = bc_policy if index == 0 else load_acting_policy(stage.path)[0]
         with torch.no_grad():
             drawn.append(policy.sample(obs.repeat_interleave(samples, 0), "ode", generator).view(len(obs), samples, -1))
     chunks = torch.stack(drawn)  # [S, K, N, D]

@@ -390,8 +390,9 @@ class VecEnv:
                 if i in self._frames:
                     self._frames[i] += frames
                 elapsed = self._elapsed[i] + np.arange(1, h + 1)
-                faulted_after = np.arange(1, h + 1) == h if fault is not None else False  # ends at its last good step
-                truncated = (truncated | (elapsed >= limit) | faulted_after) & ~terminated
+                truncated = truncated | (elapsed >= limit)
+                truncated[-1] |= fault is not None  # a fault ends the episode at its last good step
+                truncated &= ~terminated
                 reached = (self._success[i] | np.logical_or.accumulate(success)) & (fault is None)
                 before = np.concatenate([self.obs[i][None], next_obs[:-1]])
                 out.obs[:h, i], out.actions[:h, i], out.rewards[:h, i] = before, actions[i, :h], rewards
