@@ -311,6 +311,15 @@ def record_outcome(out: Path, outcome: "Outcome") -> None:
     write_json_atomic(out / STATE_FILE, state)
 
 
+# Overrides that decide only how a run is saved and logged, never what it learns: a grid may change them between
+# sweeps (say, to checkpoint more often before a long resume), and a resumed run takes the new values.
+BOOKKEEPING_KEYS = ("train.checkpoint_every", "train.log_every")
+
+
+def learning_overrides(overrides: dict) -> dict:
+    return {k: v for k, v in overrides.items() if k not in BOOKKEEPING_KEYS}
+
+
 def plan_job(spec: RunSpec, out: Path, state: dict | None = None, retry_failed: bool = False) -> Job:
     """What a run directory needs: its latest checkpoint's metadata says whether the loop completed, the sweep's
     state file whether its last try failed (rerun only with `retry_failed`; the others are planned the same either
@@ -322,7 +331,7 @@ def plan_job(spec: RunSpec, out: Path, state: dict | None = None, retry_failed: 
         return Job(spec, path, "held", error=record.get("error"))
     if (path / "sweep.json").exists():
         stored = json.loads((path / "sweep.json").read_text())["overrides"]
-        if stored != spec.overrides:
+        if learning_overrides(stored) != learning_overrides(spec.overrides):
             raise OGPOError(f"{path} was started with overrides {stored}, not {spec.overrides}; pass another --out "
                             "or delete that run directory")
     if (path / "checkpoints" / "latest").exists():
@@ -421,9 +430,21 @@ def build_bc(task: str, cfg: RunConfig, path: Path) -> BCResult:
         return BCResult(task, path, error=failure(err, path))
 
 
+def adopt_bookkeeping(job: Job) -> None:
+    """Write the grid's bookkeeping overrides into a resumed run's config.json and sweep.json."""
+    changed = {k: v for k, v in job.spec.overrides.items() if k in BOOKKEEPING_KEYS}
+    if not changed:
+        return
+    cfg = RunConfig.from_dict(json.loads((job.path / "config.json").read_text()))
+    apply_overrides(cfg, changed)
+    write_json_atomic(job.path / "config.json", cfg.to_dict())
+    write_json_atomic(job.path / "sweep.json", job.spec.record())
+
+
 def train(job: Job, bc_path: Path, preset: str, extra: dict, progress: bool) -> dict:
     """Resume the run from its checkpoint, or (re)start it from the BC checkpoint with its sweep.json."""
     if job.action == "resume":
+        adopt_bookkeeping(job)
         return finetune(None, job.path, resume=True, progress=progress)  # under the run's own config.json
     if job.action == "restart":
         shutil.rmtree(job.path)

@@ -139,6 +139,26 @@ def test_interrupted_run_resumes_and_dead_run_restarts(local_sweep, tmp_path, ca
     assert rows(dead) == rows(finished / "toy-bimodal/calql/seed0")
 
 
+def test_a_resumed_run_takes_new_bookkeeping_overrides_and_learns_the_same(local_sweep, tmp_path, capsys):
+    grid, finished, _ = local_sweep
+    out = tmp_path / "out"
+    shutil.copytree(finished, out)
+    cut = out / "toy-bimodal/ogpo+/seed0"
+    full_rows = rows(cut)
+    cfg, record = RunConfig.from_dict(json.loads((cut / "config.json").read_text())), (cut / "sweep.json").read_text()
+    shutil.rmtree(cut)
+    cut.mkdir()
+    (cut / "sweep.json").write_text(record)
+    finetune(cfg, cut, init_checkpoint=out / "toy-bimodal/bc", progress=False, stop_after_env_steps=96)
+
+    assert main(sweep_args(grid, out, "--local", "--set", "train.checkpoint_every=48")) == 0
+    lines = run_lines(capsys.readouterr().out)
+    assert lines.pop("ogpo+/seed0") == ["resumed", "finished"] and set(map(tuple, lines.values())) == {("skipped",)}
+    assert json.loads((cut / "config.json").read_text())["train"]["checkpoint_every"] == 48
+    assert json.loads((cut / "sweep.json").read_text())["overrides"]["train.checkpoint_every"] == 48
+    assert rows(cut) == full_rows  # checkpointing more often changes nothing the run learns or logs
+
+
 def test_unfinished_bc_start_is_rebuilt(tmp_path, capsys):
     (tmp_path / "grid.toml").write_text(GRID)
     bc = tmp_path / "out" / "toy-bimodal" / "bc"
