@@ -62,8 +62,8 @@ class CriticConfig:
     """Hidden layers of each critic MLP."""
     layer_norm: bool = True
     """LayerNorm after every hidden layer."""
-    lr: float = 3e-4
-    """Critic learning rate."""
+    lr: float = 4.5e-5
+    """Critic learning rate online, constant (authors: their online optimisers are rebuilt at ppo_lr 4.5e-5)."""
     weight_decay: float = 1e-5
     """AdamW weight decay of the critics."""
     batch_size: int = 256
@@ -430,7 +430,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 5,
         "actor.num_states": 64, "actor.group_size": 8, "actor.lr": 1e-4, "actor.lr_warmup": 200,
         "actor.lr_decay": 10_000, "actor.lr_end": 3e-5, "actor.tau": 0.02, "actor.bc_batch_size": 128,
-        "critic.batch_size": 256, "critic.tau": 0.05,
+        "critic.batch_size": 256, "critic.tau": 0.05, "critic.lr": 3e-4,
         "pretrain.max_steps": 20_000, "pretrain.lr": 1e-4, "pretrain.eval_every": 250, "pretrain.eval_episodes": 50,
         "pretrain.num_demos": 100,
         # Bounded inputs off the demo manifold (measured on lift, README "where ogpo differs from the authors").

@@ -26,6 +26,7 @@ EXPECTED = {
     "pen": (45, 24, 100, (-1.0, 1.0)),
     "relocate": (39, 30, 200, (-1.0, 1.0)),
     "pusht": (5, 2, 300, (0.0, 512.0)),
+    "pusht-keypoints": (20, 2, 300, (0.0, 512.0)),
 }
 
 
@@ -111,8 +112,10 @@ def test_vecenv_counts_chunked_steps_exactly(name: str) -> None:
         assert (record.length, record.success) == (task.max_episode_steps, False)
         if task.suite == "kitchen":
             assert record.ret in (0.0, 1.0, 2.0, 3.0)
-        if task.suite == "pusht":
+        if task.name == "pusht":
             assert 0.0 <= record.ret < task.max_episode_steps
+        if task.name == "pusht-keypoints":  # sparse: -1 on every step that does not reach the goal
+            assert record.ret == -task.max_episode_steps
 
 
 @pytest.mark.parametrize("name", ["kitchen-complete", "kitchen-mixed"])
@@ -227,3 +230,82 @@ def test_pusht_expert_episodes_replay_exactly(pusht_demos) -> None:
     np.testing.assert_array_equal(again.episode_ends, pusht_demos.episode_ends[:1])
     np.testing.assert_array_equal(again.observations, pusht_demos.observations[:steps])
     np.testing.assert_array_equal(again.actions, pusht_demos.actions[:steps])
+
+
+# ------------------------------------------------------------------------------------ Push-T keypoints (the authors')
+
+
+def test_pusht_keypoints_follow_the_block_pose_in_diffusion_policys_layout() -> None:
+    import shapely.geometry as sg
+
+    from ogpo.envs.pusht import _T_OUTLINE, block_keypoints_local, keypoint_observation
+
+    local = block_keypoints_local()
+    assert local.shape == (9, 2)
+    tee = sg.Polygon(_T_OUTLINE)  # every keypoint is a T pixel shifted by less than one pixel per axis
+    assert all(tee.distance(sg.Point(p)) < 1.5 for p in local)
+    assert np.linalg.norm(local[:, None] - local[None], axis=-1)[~np.eye(9, dtype=bool)].min() > 15  # spread out
+    state = np.array([[100.0, 50.0, 300.0, 200.0, np.pi / 2]])
+    obs = keypoint_observation(state)[0]  # [20]: 9 (x, y) block keypoints, then the agent
+    rotated = np.stack([-local[:, 1], local[:, 0]], 1) + [300.0, 200.0]  # a quarter turn: (x, y) -> (-y, x)
+    np.testing.assert_allclose(obs[:18].reshape(9, 2), rotated, atol=1e-4)
+    np.testing.assert_array_equal(obs[18:], [100.0, 50.0])
+
+
+def test_pusht_keypoints_env_pays_the_sparse_reward(envs) -> None:
+    from ogpo.envs.pusht import keypoint_observation
+
+    env = envs["pusht-keypoints"]
+    obs, info = env.reset(seed=0)
+    np.testing.assert_allclose(obs, keypoint_observation(info["state"]), atol=1e-4)
+    _, reward, terminated, _, info = env.step(obs[18:])
+    assert (reward, info["success"], terminated) == (-1.0, False, False)
+    sim = env.unwrapped
+    goal_x, goal_y, goal_angle = sim.goal_pose
+    sim.block.angle, sim.block.position = goal_angle, (goal_x, goal_y)
+    sim.block.velocity, sim.block.angular_velocity = (0, 0), 0
+    sim.agent.position = (60.0, 60.0)
+    _, reward, terminated, _, info = env.step(np.array([60.0, 60.0], dtype=np.float32))
+    assert (reward, info["success"], terminated) == (0.0, True, True)
+
+
+def test_public_pusht_zarr_reads_as_keypoints_with_sparse_rewards(tmp_path: Path) -> None:
+    import zarr
+
+    from ogpo import OGPOError
+    from ogpo.data import read_demos
+    from ogpo.data.demoset import DemoSet
+    from ogpo.envs.pusht import keypoints_from_dataset, keypoint_observation
+
+    rng = np.random.default_rng(3)
+    state = np.concatenate([rng.uniform(50, 450, (7, 4)), rng.uniform(0, 2 * np.pi, (7, 1))], 1).astype(np.float32)
+    path = tmp_path / "pusht" / "pusht_cchi_v7_replay.zarr"  # the public layout, as diffusion_policy ships it
+    root = zarr.open_group(path, mode="w", zarr_format=2)
+    for name, value in {"data/state": state, "data/action": rng.uniform(0, 512, (7, 2)).astype(np.float32),
+                        "data/keypoint": rng.uniform(0, 512, (7, 9, 2)).astype(np.float32),
+                        "data/n_contacts": np.zeros((7, 1), np.float32),
+                        "meta/episode_ends": np.array([3, 7])}.items():
+        root.create_array(name, data=value)
+    demos = read_demos(tmp_path, get_task("pusht-keypoints"))  # found under the data-set root by its path
+    np.testing.assert_allclose(demos.observations, keypoint_observation(state), atol=1e-4)
+    np.testing.assert_array_equal(demos.sim_states, state)
+    np.testing.assert_array_equal(demos.rewards, [-1, -1, 0, -1, -1, -1, 0])  # 0 where each episode succeeds
+    assert read_demos(path, get_task("pusht")).obs_dim == 5  # the state task reads the same file as it is
+    agent_only = DemoSet(state[:, :2], state[:, :2], np.zeros(7), [3, 7], [True, True], source="lerobot/pusht")
+    with pytest.raises(OGPOError, match="lerobot/pusht stores only the agent position"):
+        keypoints_from_dataset(agent_only)
+
+
+def test_pusht_keypoint_expert_writes_the_zarr_layout_and_reads_back_the_same(tmp_path: Path, pusht_demos) -> None:
+    from ogpo.pipeline import generate_demos
+    from ogpo.data import read_demos
+
+    demos = generate_demos("pusht-keypoints", 1, 0, tmp_path)
+    assert (tmp_path / "demos.zarr" / ".zgroup").is_file() and demos.success.all()
+    steps = pusht_demos.episode_ends[0]  # the same planner rollout as the state task's first episode
+    np.testing.assert_array_equal(demos.sim_states, pusht_demos.observations[:steps])
+    np.testing.assert_array_equal(demos.actions, pusht_demos.actions[:steps])
+    assert demos.rewards[-1] == 0.0 and np.all(demos.rewards[:-1] == -1.0)
+    back = read_demos(tmp_path / "demos.zarr", get_task("pusht-keypoints"))
+    for name in ("observations", "actions", "rewards", "episode_ends", "success", "sim_states"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(demos, name), err_msg=name)

@@ -115,6 +115,48 @@ def test_robomimic_defaults_carry_the_authors_bonus_and_limits():
     assert get_task("square").datasets[0] == "square/mh/low_dim_v15.hdf5"
 
 
+# (task, preset, algo) -> settings of the authors' scripts/ogpo/<task>.sh that the resolved config must carry.
+SCRIPT_SETTINGS = {
+    ("pusht-keypoints", "paper", "ogpo+"): {"critic.discount": 0.95, "actor.bc_weight": 0.1,
+                                            "actor.critic_on_success": False, "policy.denoising_steps": 10},
+    ("pusht-keypoints", "cpu", "ogpo+"): {"critic.discount": 0.95, "actor.bc_weight": 0.1,
+                                          "actor.critic_on_success": False},
+    ("pusht-keypoints", "cpu", "qc"): {"critic.discount": 0.95, "actor.bc_weight": 0.0},  # the task's, not OGPO's
+    ("door", "paper", "ogpo+"): {"policy.denoising_steps": 3, "critic.discount": 0.95, "actor.tau": 0.05,
+                                 "pretrain.max_steps": 50_000, "train.env_steps": 500_000, "train.utd": 1.0,
+                                 "actor.advantage": "vanilla", "actor.critic_on_success": False},
+    ("relocate", "cpu", "ogpo+"): {"policy.denoising_steps": 3, "critic.discount": 0.95, "actor.tau": 0.05},
+    ("tool_hang", "paper", "ogpo+"): {"policy.horizon": 8, "critic.discount": 0.999, "policy.num_layers": 5,
+                                      "critic.num_layers": 5, "train.warmup_env_steps": 40_000,
+                                      "actor.advantage": "conservative", "actor.critic_on_success": False},
+    ("tool_hang", "cpu", "ogpo+"): {"policy.horizon": 8, "critic.discount": 0.999, "critic.num_layers": 3},
+    ("transport", "paper", "ogpo+"): {"policy.horizon": 8, "pretrain.max_steps": 1_000_000,
+                                      "train.env_steps": 3_000_000, "actor.advantage": "conservative",
+                                      "actor.critic_on_success": True},
+    ("square", "paper", "ogpo+"): {"actor.advantage": "conservative", "actor.critic_on_success": True,
+                                   "critic.lr": 4.5e-5},
+    ("square", "cpu", "ogpo+"): {"actor.advantage": "conservative", "critic.lr": 3e-4},
+    ("lift", "paper", "ogpo+"): {"actor.advantage": "vanilla", "policy.horizon": 4, "critic.discount": 0.99},
+}
+
+
+@pytest.mark.parametrize("where", list(SCRIPT_SETTINGS), ids=lambda w: "-".join(w))
+def test_task_defaults_carry_each_launch_script(where):
+    task, preset, algo = where
+    cfg = build_config(preset, task=task, algo=algo)
+    resolved = {key: getattr(getattr(cfg, key.split(".")[0]), key.split(".")[1]) for key in SCRIPT_SETTINGS[where]}
+    assert resolved == SCRIPT_SETTINGS[where]
+
+
+def test_ogpo_tasks_shows_the_per_task_recipes(capsys):
+    from ogpo.cli import main
+
+    assert main(["tasks", "--show-defaults"]) == 0
+    out = capsys.readouterr().out
+    assert "--algo ogpo+ (paper): actor.bc_weight=0.1, actor.critic_on_success=False" in out  # pusht-keypoints
+    assert "defaults (paper): policy.denoising_steps=3, critic.discount=0.95, actor.tau=0.05" in out  # Adroit
+
+
 @pytest.mark.parametrize("mode", ["none", "std", "minmax"])
 def test_observation_normalisations(mode):
     rng = np.random.default_rng(0)

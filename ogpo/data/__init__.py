@@ -99,8 +99,8 @@ def _not_found(candidates: list[Path], task: Task | None) -> OGPOError:
 def read_demos(path: Path | str, task: Task | None = None, filter: str | None = None) -> DemoSet:
     """Read demonstrations from a file, data-set directory, or (with `task`) a root holding `task.datasets`.
 
-    `filter` selects a robomimic `mask/<filter>` split. With `task`, the result is checked against the task's
-    observation and action sizes.
+    `filter` selects a robomimic `mask/<filter>` split. With `task`, the episodes are mapped by `task.from_dataset`
+    (where it has one) and checked against the task's observation and action sizes.
     """
     path = Path(path)
     roots = [path / dataset for dataset in task.datasets] if task is not None else []
@@ -119,6 +119,8 @@ def read_demos(path: Path | str, task: Task | None = None, filter: str | None = 
             raise OGPOError(f"{path} is a directory in no known demonstration layout; pass {SUPPORTED}.")
     demos = _read(path, fmt, filter)
     if task is not None:
+        if task.from_dataset is not None:
+            demos = task.from_dataset(demos)
         demos.check_matches(task.obs_dim, task.act_dim, task.name)
     return demos
 

@@ -70,7 +70,8 @@ def read_diffusion_policy_zarr(path: str | os.PathLike) -> DemoSet:
 def write_diffusion_policy_zarr(path: str | os.PathLike, demos: DemoSet) -> None:
     """Write `demos` as a zarr format 2 store `path` with `data/state`, `data/action` and `meta/episode_ends`.
 
-    Rewards are not stored (the layout has none). The store appears at `path` only once complete; an existing
+    `data/state` is the simulator state: `demos.sim_states` where the demos carry them (Push-T keypoint episodes,
+    whose observations are computed from it), else the observations. Rewards are not stored (the layout has none). The store appears at `path` only once complete; an existing
     store there is replaced.
     """
     path = os.fspath(path)
@@ -86,7 +87,8 @@ def write_diffusion_policy_zarr(path: str | os.PathLike, demos: DemoSet) -> None
     old_path = tmp_path + ".old"
     try:
         root = zarr.open_group(tmp_path, mode="w-", zarr_format=2)
-        root.create_array("data/state", data=demos.observations)
+        state = demos.observations if demos.sim_states is None else demos.sim_states
+        root.create_array("data/state", data=np.asarray(state, dtype=np.float32))
         root.create_array("data/action", data=demos.actions)
         root.create_array("meta/episode_ends", data=demos.episode_ends)
         # A directory cannot be swapped in one rename: move an existing store aside, rename, then drop the old.

@@ -31,7 +31,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from ogpo.envs.registry import Task, register, render_kwargs
+from ogpo.envs.registry import Task, register, render_kwargs, with_ogpo_recipe
 
 
 def import_gymnasium_robotics() -> None:
@@ -109,6 +109,13 @@ def _make_env(spec: _Spec, render: bool = False) -> gymnasium.Env:
     return _AdroitConvention(env, spec)
 
 
+# scripts/ogpo/adroit.sh: 3 flow steps, discount 0.95, actor EMA 0.05 for every method, no critic updates on the
+# success buffer for OGPO; with the paper preset its 50k BC steps and 500k online steps. The script also sets
+# `utd_q=4` and `adv_strategy=conservative` but does not pass them to its main.py, so its runs used one critic update
+# per env step and vanilla advantages, as here (README "Per-task recipes").
+_RECIPE = {"policy.denoising_steps": 3, "critic.discount": 0.95, "actor.tau": 0.05}
+_DEFAULTS = {"paper": {**_RECIPE, "pretrain.max_steps": 50_000, "train.env_steps": 500_000}, "cpu": dict(_RECIPE)}
+
 for _name, _spec in _TASKS.items():
     register(Task(
         name=_name,
@@ -125,4 +132,6 @@ for _name, _spec in _TASKS.items():
         ),
         demo_source=f"Minari D4RL/{_name}/{{human,cloned,expert}}-v2 (D4RL's Adroit demonstrations)",
         datasets=tuple(f"D4RL/{_name}/{regime}-v2" for regime in ("human", "cloned", "expert")),
+        defaults=_DEFAULTS,
+        algo_defaults=with_ogpo_recipe({}, {"actor.critic_on_success": False}),
     ))

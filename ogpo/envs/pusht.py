@@ -1,4 +1,5 @@
-"""Push-T with state observations (`pusht`) on gym-pusht's `gym_pusht/PushT-v0`, diffusion_policy's task.
+"""Push-T on gym-pusht's `gym_pusht/PushT-v0`, diffusion_policy's task: `pusht` (5-D state, dense coverage reward)
+and `pusht-keypoints` (block keypoints, sparse reward: the OGPO authors' `pusht-keypoints-v0`).
 
 A disc agent (radius 15) pushes a T-shaped block to a fixed goal pose (x 256, y 256, angle pi/4) in a 512x512
 arena. The action is the agent's target position in pixels, [0, 512]^2, tracked by a PD controller at 10 Hz;
@@ -6,6 +7,13 @@ the observation is `[agent_x, agent_y, block_x, block_y, block_angle]` (the layo
 `pusht_cchi_v7_replay.zarr` `data/state`), cast to float32. The reward is the env's own coverage reward,
 `clip(coverage / 0.95, 0, 1)` where coverage is the fraction of the goal T's area the block covers; success is
 coverage > 0.95 (the env's `is_success`), where the env terminates. 300 steps, as in diffusion_policy.
+
+`pusht-keypoints` observes diffusion_policy's keypoint layout, `[block keypoints (9 x 2), agent_x, agent_y]` (20-D),
+the 9 keypoints fixed in the block's frame (`block_keypoints_local`) and moved with its pose; its reward is sparse,
+-1 per step and 0 on the step that reaches coverage > 0.95 (the authors' `rew_fn='sparse'`). The authors' env
+appends a visibility mask of 20 ones (keypoint_visible_rate 1.0), constant and so left out here. Public data
+(`pusht_cchi_v7_replay.zarr`) maps to it through `Task.from_dataset`: keypoints are recomputed from `data/state`, as
+the authors' loader does, and rewards relabelled sparse.
 
 Nothing is rendered: with `obs_type="state"` the env draws only when `render()` is called (videos).
 
@@ -24,14 +32,16 @@ import functools
 import heapq
 import math
 import os
+from dataclasses import replace
 from typing import Any
 
 import gymnasium
 import numpy as np
 
+from ogpo import OGPOError
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.experts import rollout_demos
-from ogpo.envs.registry import RENDER_SIZE, Task, register
+from ogpo.envs.registry import RENDER_SIZE, Task, both_presets, register, with_ogpo_recipe
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
 ARENA = 512.0
@@ -80,6 +90,89 @@ def _make_env(render: bool = False) -> gymnasium.Env:
     return _PushTConvention(env)
 
 
+# --- Keypoint observations and the sparse reward (`pusht-keypoints`) -------------------------------------------
+
+NUM_BLOCK_KEYPOINTS = 9
+KEYPOINT_OBS_DIM = 2 * NUM_BLOCK_KEYPOINTS + 2
+
+
+@functools.cache
+def block_keypoints_local() -> np.ndarray:
+    """[9, 2] block-frame keypoints by diffusion_policy's construction (`PymunkKeypointManager`): the T filled in
+    pixels at position (256, 300), angle 0 on a 512x512 canvas, farthest-point sampling of its pixel coordinates from
+    a start drawn by `default_rng(0)`, then each point shifted by U(0, 1) from the same generator."""
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    import pygame
+
+    canvas = pygame.Surface((int(ARENA), int(ARENA)))
+    canvas.fill((255, 255, 255))
+    origin = np.array([256.0, 300.0])
+    for box in _T_BOXES:
+        pygame.draw.polygon(canvas, (119, 136, 153), [tuple(np.round(corner + origin)) for corner in box])
+    filled = (pygame.surfarray.array3d(canvas).transpose(1, 0, 2) != 255).any(-1)  # [row = y, col = x]
+    rows, cols = np.nonzero(filled)  # row-major, as boolean indexing of the image orders pixels
+    points = np.stack([cols, rows], 1).astype(np.float64) - origin  # [P, 2] block-frame (x, y)
+    rng = np.random.default_rng(0)
+    chosen = [int(rng.choice(len(points)))]
+    nearest = np.linalg.norm(points - points[chosen[0]], axis=1)  # [P] distance to the closest chosen point
+    for _ in range(NUM_BLOCK_KEYPOINTS - 1):
+        chosen.append(int(np.argmax(nearest)))
+        nearest = np.minimum(nearest, np.linalg.norm(points - points[chosen[-1]], axis=1))
+    return points[chosen] + rng.uniform(0, 1, size=(NUM_BLOCK_KEYPOINTS, 2))
+
+
+def keypoint_observation(states: np.ndarray) -> np.ndarray:
+    """States [..., 5] (agent x, y, block x, y, angle) -> keypoint observations [..., 20] (block keypoints, agent)."""
+    states = np.asarray(states, dtype=np.float64)
+    angle = states[..., 4]
+    cos, sin = np.cos(angle)[..., None], np.sin(angle)[..., None]  # [..., 1]
+    local = block_keypoints_local()  # [9, 2]
+    world = np.stack([cos * local[:, 0] - sin * local[:, 1], sin * local[:, 0] + cos * local[:, 1]], -1)
+    world = world + states[..., None, 2:4]  # [..., 9, 2]
+    return np.concatenate([world.reshape(*states.shape[:-1], -1), states[..., :2]], -1).astype(np.float32)
+
+
+def sparse_reward(success: bool) -> float:
+    """The authors' Push-T reward: -1 per step until the step that reaches the coverage threshold, which pays 0."""
+    return 0.0 if success else -1.0
+
+
+class _KeypointObservations(gymnasium.Wrapper):
+    """`pusht-keypoints`: keypoint observations of the state env and its sparse reward."""
+
+    def __init__(self, env: gymnasium.Env):
+        super().__init__(env)
+        self.observation_space = gymnasium.spaces.Box(0.0, ARENA, (KEYPOINT_OBS_DIM,), np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        state, info = self.env.reset(seed=seed, options=options)
+        return keypoint_observation(state), {**info, "state": state}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        state, _, terminated, truncated, info = self.env.step(action)
+        return keypoint_observation(state), sparse_reward(info["success"]), terminated, truncated, {**info, "state": state}
+
+
+def _make_keypoint_env(render: bool = False) -> gymnasium.Env:
+    return _KeypointObservations(_make_env(render))
+
+
+def keypoints_from_dataset(demos: DemoSet) -> DemoSet:
+    """Push-T episodes with 5-D states (diffusion_policy's `data/state`, the `pusht` task's demos) as `pusht-keypoints`
+    episodes: keypoint observations, the states kept as `sim_states`, and sparse rewards (-1 per step, 0 on the last
+    step of a successful episode, as the authors label the zarr). Keypoint observations pass through unchanged."""
+    if demos.obs_dim == KEYPOINT_OBS_DIM:
+        return demos
+    if demos.obs_dim != OBS_DIM:
+        raise OGPOError(
+            f"{demos.source or 'demonstrations'}: pusht-keypoints needs the 5-D Push-T state (agent x, y, block x, y, "
+            f"angle) to place the block keypoints, but the episodes have {demos.obs_dim}-D observations (LeRobot's "
+            f"lerobot/pusht stores only the agent position); pass diffusion_policy's pusht_cchi_v7_replay.zarr")
+    rewards = np.full(len(demos.observations), -1.0, np.float32)
+    rewards[demos.episode_ends[demos.success] - 1] = 0.0
+    return replace(demos, observations=keypoint_observation(demos.observations), rewards=rewards,
+                   sim_states=demos.observations, source=f"{demos.source} as Push-T keypoints, sparse reward")
+
 
 # --- Scripted expert -------------------------------------------------------------------------------------------
 
@@ -87,6 +180,11 @@ DEFAULT_NOISE_STD = 2.0
 """Std (pixels) of the Gaussian noise added to every expert action before clipping to the arena; the planner is
 closed-loop and corrects for it."""
 
+_T_BOXES = (
+    np.array([(-60, 0), (60, 0), (60, 30), (-60, 30)], dtype=np.float64),
+    np.array([(-15, 30), (15, 30), (15, 120), (-15, 120)], dtype=np.float64),
+)
+"""gym-pusht's (and diffusion_policy's) T: the bar and the stem, in the block's body frame."""
 _T_OUTLINE = np.array(
     [(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)], dtype=np.float64,
 )
@@ -314,6 +412,15 @@ def scripted_demos(num_episodes: int, seed: int, noise_std: float = DEFAULT_NOIS
         f"pusht scripted push planner ({num_episodes} episodes, seed {seed}, noise std {noise_std} px)",
     )
 
+def scripted_keypoint_demos(num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
+    """The push planner's episodes as `pusht-keypoints` demonstrations (the same rollouts as `scripted_demos`).
+
+    Only successful episodes are kept: they are written in diffusion_policy's zarr layout, which has no success
+    flags and is read as all successful (the planner succeeded in 50/50 seeded episodes)."""
+    demos = keypoints_from_dataset(scripted_demos(num_episodes, seed, noise_std))
+    return demos.select_episodes(demos.success)
+
+
 register(Task(
     name="pusht",
     suite="pusht",
@@ -334,4 +441,30 @@ register(Task(
     action_low=0.0,
     action_high=ARENA,
     datasets=("pusht/pusht_cchi_v7_replay.zarr", "lerobot/pusht"),
+))
+
+
+register(Task(
+    name="pusht-keypoints",
+    suite="pusht",
+    obs_dim=KEYPOINT_OBS_DIM,
+    act_dim=ACT_DIM,
+    max_episode_steps=MAX_EPISODE_STEPS,
+    make_env=_make_keypoint_env,
+    make_render_env=functools.partial(_make_keypoint_env, render=True),
+    reward="-1 per step, 0 on the step that reaches coverage > 0.95, which ends the episode (the authors' sparse reward)",
+    demo_source=(
+        "diffusion_policy pusht_cchi_v7_replay.zarr, keypoints recomputed from data/state; locally the scripted push "
+        "planner's episodes, written in that zarr layout"
+    ),
+    expert=scripted_keypoint_demos,
+    demo_file="demos.zarr",
+    action_low=0.0,
+    action_high=ARENA,
+    datasets=("pusht/pusht_cchi_v7_replay.zarr",),
+    from_dataset=keypoints_from_dataset,
+    # scripts/ogpo/pusht.sh: discount 0.95 for every method; OGPO clones the success buffer at weight 0.1 and trains
+    # no critic on it. Its wrapper scales observations by the fixed 2x/512 - 1; min-max over the demos is the near match.
+    defaults=both_presets({"critic.discount": 0.95, "policy.obs_norm": "minmax", "policy.obs_clip": 2.0}),
+    algo_defaults=with_ogpo_recipe({}, {"actor.bc_weight": 0.1, "actor.critic_on_success": False}),
 ))

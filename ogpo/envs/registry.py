@@ -53,6 +53,10 @@ class Task:
     """`with_env_meta(task, meta)` rebuilds the task from environment metadata a data file stores (robomimic
     `env_args`); use `Task.in_env` rather than calling it."""
 
+    from_dataset: Callable[[DemoSet], DemoSet] | None = None
+    """Maps episodes as a data set stores them to this task's observations and rewards (`read_demos` applies it),
+    e.g. Push-T keypoints computed from diffusion_policy's `data/state`; None: files hold the task's own."""
+
     env_meta: dict | None = None
     """The data file's environment metadata this task was rebuilt from (None: the registered defaults)."""
 
@@ -65,6 +69,20 @@ class Task:
     """Per-task overrides of the run config, applied on top of the chosen preset."""
     algo_defaults: dict = field(default_factory=dict)
     """{algo: {preset: overrides}}: a method's settings for this task (its launch script's), applied after its switches."""
+
+
+def both_presets(values: dict) -> dict:
+    """The same settings under both presets: a launch script's recipe, as opposed to what CPU cost scales."""
+    return {"paper": dict(values), "cpu": dict(values)}
+
+
+OGPO_PLUS = ("ogpo+", "ogpo+ca")
+"""The methods the authors' `scripts/ogpo/<task>.sh` run (`algo=ogpo` with `use_bc_regularization=true`)."""
+
+
+def with_ogpo_recipe(algo_defaults: dict, values: dict) -> dict:
+    """`algo_defaults` plus a task script's OGPO settings (`values`, both presets) for OGPO+ and OGPO+CA."""
+    return {**algo_defaults, **{algo: both_presets(values) for algo in OGPO_PLUS}}
 
 
 RENDER_SIZE = 256

@@ -29,7 +29,7 @@ import gymnasium
 import numpy as np
 
 from ogpo import OGPOError
-from ogpo.envs.registry import RENDER_SIZE, Task, register
+from ogpo.envs.registry import RENDER_SIZE, Task, both_presets, register, with_ogpo_recipe
 
 # The controller of robomimic's data sets, in robosuite 1.4's per-arm format (as their `env_args` store it).
 ROBOMIMIC_OSC_POSE = {
@@ -205,22 +205,40 @@ def _task_from_env_meta(task: Task, env_args: dict) -> Task:
                    make_render_env=functools.partial(RobomimicEnv, env_args, spec, render=True))
 
 
-def _both(values: dict) -> dict:
-    return {"paper": values, "cpu": values}
-
-
 # The baselines' launch scripts (OGPO_public scripts/<method>/{square,toolhang,transport}.sh) where they differ from
 # the method's defaults; lift and can have no scripts and take square's. CPU runs keep EXPO at one full update per
 # env step (ALGO_PRESET_SCALES) and the cpu preset's network sizes.
-_SQUARE_LIKE = {"qc": _both({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}},
-                "dsrl": _both({"dsrl.noise_action_scale": 1.0, "critic.tau": 0.05, "train.utd": 1.0})}
+_SQUARE_LIKE = {"qc": both_presets({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}},
+                "dsrl": both_presets({"dsrl.noise_action_scale": 1.0, "critic.tau": 0.05, "train.utd": 1.0})}
+# OGPO's own scripts (scripts/ogpo/{square,toolhang,transport}.sh): conservative advantages on all three, critic
+# updates on the success buffer except on tool_hang. Lift and can have no script: they run OGPO+ as the paper defines
+# it (vanilla advantages, success-buffer critic updates), the recipe of docs/results/robomimic.
 _ALGO_DEFAULTS = {
-    "lift": _SQUARE_LIKE, "can": _SQUARE_LIKE, "square": _SQUARE_LIKE,
-    "tool_hang": {"qc": {"paper": {"critic.tau": 0.05, "critic.num_layers": 5}, "cpu": {"critic.tau": 0.05}},
-                  "expo": {"paper": {"train.warmup_env_steps": 40_000}},
-                  "dsrl": {"paper": {"critic.tau": 0.05, "train.utd": 0.5, "train.warmup_env_steps": 40_000},
-                           "cpu": {"critic.tau": 0.05}}},
-    "transport": {"dsrl": {"paper": {"train.utd": 2.5}}},
+    "lift": _SQUARE_LIKE, "can": _SQUARE_LIKE,
+    "square": with_ogpo_recipe(_SQUARE_LIKE, {"actor.advantage": "conservative", "actor.critic_on_success": True}),
+    "tool_hang": with_ogpo_recipe(
+        {"qc": {"paper": {"critic.tau": 0.05, "critic.num_layers": 5}, "cpu": {"critic.tau": 0.05}},
+         "expo": {"paper": {"train.warmup_env_steps": 40_000}},
+         "dsrl": {"paper": {"critic.tau": 0.05, "train.utd": 0.5, "train.warmup_env_steps": 40_000},
+                  "cpu": {"critic.tau": 0.05}}},
+        {"actor.advantage": "conservative", "actor.critic_on_success": False}),
+    "transport": with_ogpo_recipe({"dsrl": {"paper": {"train.utd": 2.5}}},
+                                  {"actor.advantage": "conservative", "actor.critic_on_success": True}),
+}
+
+# Every method's settings on a task whose scripts share them: the chunk and discount of tool_hang's and transport's
+# 800-1000-step episodes, and (paper preset) their deeper 5x512 networks, BC length and 40k-step warm-up.
+_SUCCESS_BONUS = {"train.success_bonus": 5.0}  # the authors' robomimic wrapper: `reward - 1`, then `+ 5.0` on success
+_LONG_HORIZON = {"policy.horizon": 8, "critic.discount": 0.999}
+_DEEP = {"policy.num_layers": 5, "critic.num_layers": 5, "train.warmup_env_steps": 40_000}
+# Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps; lift's BC
+# success also jumps by 0.4 within 100 steps, hence the frequent checks.
+_CPU_BC_CHECKS = {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25}
+_TASK_DEFAULTS = {
+    "lift": {}, "can": {}, "square": {},
+    "tool_hang": {"paper": {**_LONG_HORIZON, **_DEEP}, "cpu": _LONG_HORIZON},
+    "transport": {"paper": {**_LONG_HORIZON, **_DEEP, "pretrain.max_steps": 1_000_000, "train.env_steps": 3_000_000},
+                  "cpu": _LONG_HORIZON},
 }
 
 
@@ -252,10 +270,7 @@ for _name, _spec in _TASKS.items():
         env_workers=True,
         with_env_meta=_task_from_env_meta,
         demo_file="demos.hdf5",
-        # Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps;
-        # lift's BC success also jumps by 0.4 within 100 steps, hence the frequent checks.
-        # The authors' robomimic wrapper adds +5 on the success step (`reward - 1`, then `+ 5.0`).
         algo_defaults=_ALGO_DEFAULTS[_name],
-        defaults={"paper": {"train.success_bonus": 5.0},
-                  "cpu": {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25, "train.success_bonus": 5.0}},
+        defaults={"paper": {**_SUCCESS_BONUS, **_TASK_DEFAULTS[_name].get("paper", {})},
+                  "cpu": {**_CPU_BC_CHECKS, **_SUCCESS_BONUS, **_TASK_DEFAULTS[_name].get("cpu", {})}},
     ))
