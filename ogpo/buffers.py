@@ -8,6 +8,12 @@ valid step with gamma^L, and not at all if that step terminated the episode.
 
 The success buffer is the set of stored steps whose episode reached success: flags are set on all of an
 episode's steps when it ends successfully and cleared when a slot is overwritten.
+
+Camera frames (image observations, `frame_shape`) are kept as uint8 in a `FrameRing` beside the step rings, once
+each: a step's next frame is the frame written after its own, and an episode's end appends the final
+observation's frame. An episode of T steps takes T + 1 frames and no next-observation copy exists. The frame
+ring holds `FRAME_SLACK` x the step capacity, which covers episodes of 20 or more steps on average; where shorter
+episodes make it wrap first, the oldest steps leave the buffer with their frames.
 """
 
 from __future__ import annotations
@@ -35,10 +41,41 @@ class SequenceBatch:
     bootstrap: Tensor  # [B], gamma^L * (1 - terminal)
     next_obs: Tensor  # [B, O], s_{t+L}
     length: Tensor  # [B], L
+    images: Tensor | None = None  # [B, V, Hi, Wi, 3] uint8 frames of s_t (buffers with frames)
+    next_images: Tensor | None = None  # [B, V, Hi, Wi, 3] uint8 frames of s_{t+L}
+
+
+FRAME_SLACK = 1.05
+"""Frame-ring capacity per step of replay capacity: one frame per step plus the final frame of episodes of >= 20 steps."""
+
+
+class FrameRing:
+    """Each row's uint8 frames [V, Hi, Wi, 3] as one stream in write order, addressed by absolute frame number."""
+
+    def __init__(self, num_rows: int, capacity: int, frame_shape: tuple[int, ...], device: torch.device):
+        self.capacity = capacity
+        self.frames = torch.zeros(num_rows, capacity, *frame_shape, dtype=torch.uint8, device=device)
+        self.count = torch.zeros(num_rows, dtype=torch.long, device=device)  # frames ever written per row
+
+    def append(self, rows: Tensor, frames: Tensor) -> Tensor:
+        """Write one frame for each of `rows` [k] (distinct); returns their absolute frame numbers [k]."""
+        position = self.count[rows].clone()
+        self.frames[rows, position % self.capacity] = frames
+        self.count[rows] += 1
+        return position
+
+    def get(self, rows: Tensor, positions: Tensor) -> Tensor:
+        return self.frames[rows, positions % self.capacity]
+
+    def oldest(self) -> Tensor:
+        """[E] the oldest frame number each row still holds."""
+        return (self.count - self.capacity).clamp(min=0)
 
 
 class ReplayBuffer:
-    def __init__(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu"):
+    def __init__(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int, device: torch.device | str = "cpu",
+                 frame_shape: tuple[int, ...] | None = None):
+        """`frame_shape` [V, Hi, Wi, 3]: also store V uint8 camera frames per step (image observations)."""
         self.num_rows, self.row_capacity = num_rows, max(1, math.ceil(capacity / num_rows))
         self.obs_dim, self.act_dim, self.device = obs_dim, act_dim, torch.device(device)
         shape = (num_rows, self.row_capacity)
@@ -51,26 +88,38 @@ class ReplayBuffer:
         self.success = torch.zeros(shape, dtype=torch.bool, device=self.device)
         self.count = torch.zeros(num_rows, dtype=torch.long, device=self.device)  # steps ever written per row
         self.episode_start = torch.zeros(num_rows, dtype=torch.long, device=self.device)
+        self.frames = None
+        if frame_shape is not None:
+            self.frames = FrameRing(num_rows, math.ceil(self.row_capacity * FRAME_SLACK), tuple(frame_shape), self.device)
+            self.frame_of = torch.zeros(shape, dtype=torch.long, device=self.device)  # each step's frame number
+            self.live_from = torch.zeros(num_rows, dtype=torch.long, device=self.device)  # oldest step with its frame
+            self.pending_frame = torch.zeros(num_rows, *frame_shape, dtype=torch.uint8, device=self.device)
 
     def __len__(self) -> int:
-        return int(self.count.clamp(max=self.row_capacity).sum())
+        return int((self.count - self.first_stored()).sum())
 
     @property
     def num_successful(self) -> int:
         return int(self.success.sum())
 
     def add(self, rows: Tensor, obs: Tensor, actions: Tensor, rewards: Tensor, terminated: Tensor,
-            truncated: Tensor, next_obs: Tensor, success: Tensor) -> None:
+            truncated: Tensor, next_obs: Tensor, success: Tensor, images: Tensor | None = None,
+            next_images: Tensor | None = None) -> None:
         """Append one step for each of `rows` [k] (distinct); episodes that end here are finalised.
 
-        `success` [k] says whether the episode has reached success by this step.
+        `success` [k] says whether the episode has reached success by this step. With frames, `images` and
+        `next_images` [k, V, Hi, Wi, 3] are the frames of obs and next_obs; only an episode's last next frame is kept.
         """
         slot = self.count[rows] % self.row_capacity
         done = terminated | truncated
+        if self.frames is not None:
+            self._add_frames(rows, slot, done, images, next_images)
         self.obs[rows, slot], self.next_obs[rows, slot], self.actions[rows, slot] = obs, next_obs, actions
         self.rewards[rows, slot], self.terminated[rows, slot], self.done[rows, slot] = rewards, terminated, done
         self.success[rows, slot] = False
         self.count[rows] += 1
+        if self.frames is not None:
+            self._drop_steps_without_frames(rows)
         for row in rows[done & success].tolist():
             self._mark_successful(row)
         ended = rows[done]
@@ -83,10 +132,37 @@ class ReplayBuffer:
         open_rows = rows[self.count[rows] > self.episode_start[rows]]
         self.done[open_rows, (self.count[open_rows] - 1) % self.row_capacity] = True
         self.episode_start[open_rows] = self.count[open_rows]
+        if self.frames is not None and len(open_rows):  # the last stored step's next frame ends the episode
+            self.frames.append(open_rows, self.pending_frame[open_rows])
+            self._drop_steps_without_frames(open_rows)
+
+    def _add_frames(self, rows: Tensor, slot: Tensor, done: Tensor, images: Tensor | None,
+                    next_images: Tensor | None) -> None:
+        if images is None or next_images is None:
+            raise OGPOError("this replay buffer stores camera frames: pass images and next_images to add()")
+        self.frame_of[rows, slot] = self.frames.append(rows, images)
+        self.pending_frame[rows] = next_images
+        if bool(done.any()):
+            self.frames.append(rows[done], next_images[done])
+
+    def _drop_steps_without_frames(self, rows: Tensor) -> None:
+        """Advance `live_from` past steps whose slot or frame has been overwritten (at most 2 per append)."""
+        self.live_from[rows] = torch.maximum(self.live_from[rows], self.count[rows] - self.row_capacity)
+        for _ in range(2):
+            time = self.live_from[rows]
+            slot = time % self.row_capacity
+            dead = (time < self.count[rows]) & (self.frame_of[rows, slot] < self.frames.oldest()[rows])
+            self.success[rows[dead], slot[dead]] = False
+            self.live_from[rows[dead]] += 1
+
+    def first_stored(self) -> Tensor:
+        """[E] each row's oldest logical time still in the buffer (with its frames, where frames are stored)."""
+        first = (self.count - self.row_capacity).clamp(min=0)
+        return first if self.frames is None else torch.maximum(first, self.live_from)
 
     def _mark_successful(self, row: int) -> None:
         end = int(self.count[row])
-        start = max(int(self.episode_start[row]), end - self.row_capacity)
+        start = max(int(self.episode_start[row]), int(self.first_stored()[row]))
         self.success[row, torch.arange(start, end, device=self.device) % self.row_capacity] = True
 
     def add_episodes(self, row: int, obs: Tensor, actions: Tensor, rewards: Tensor, episode_ends: Tensor,
@@ -115,7 +191,7 @@ class ReplayBuffer:
             newest = self.count[row] - 1
             time = newest - (newest - slot) % self.row_capacity
             return row, time
-        stored = self.count.clamp(max=self.row_capacity)
+        stored = self.count - self.first_stored()
         if int(stored.sum()) == 0:
             raise OGPOError("the replay buffer is empty; collect environment steps before updating")
         flat = torch.randint(int(stored.sum()), (batch_size,), device=self.device)
@@ -127,8 +203,13 @@ class ReplayBuffer:
 
     def sample_obs(self, batch_size: int) -> Tensor:
         """Observations [B, O] of uniformly drawn stored steps (the actor's replay states)."""
+        return self.sample_states(batch_size)[0]
+
+    def sample_states(self, batch_size: int) -> tuple[Tensor, Tensor | None]:
+        """Observations [B, O] and (with frames) their frames [B, V, Hi, Wi, 3] of uniformly drawn stored steps."""
         row, start = self._sample_starts(batch_size, successful_only=False)
-        return self.obs[row, start % self.row_capacity]
+        slot = start % self.row_capacity
+        return self.obs[row, slot], None if self.frames is None else self.frames.get(row, self.frame_of[row, slot])
 
     def sample(self, batch_size: int, horizon: int, gamma: float, successful_only: bool = False) -> SequenceBatch:
         row, start = self._sample_starts(batch_size, successful_only)
@@ -147,8 +228,12 @@ class ReplayBuffer:
         bootstrap = gamma ** length.to(self.rewards.dtype) * (~self.terminated[row, last_slot]).to(self.rewards.dtype)
         action_slot = (start[:, None] + torch.minimum(steps, length[:, None] - 1)) % self.row_capacity
         actions = self.actions[rows, action_slot].reshape(batch_size, horizon * self.act_dim)
-        return SequenceBatch(self.obs[row, start % self.row_capacity], actions, reward_sum, bootstrap,
-                             self.next_obs[row, last_slot], length)
+        batch = SequenceBatch(self.obs[row, start % self.row_capacity], actions, reward_sum, bootstrap,
+                              self.next_obs[row, last_slot], length)
+        if self.frames is not None:
+            batch.images = self.frames.get(row, self.frame_of[row, start % self.row_capacity])
+            batch.next_images = self.frames.get(row, self.frame_of[row, last_slot] + 1)
+        return batch
 
     _STATE = ("obs", "next_obs", "actions", "rewards", "terminated", "done", "success", "count", "episode_start")
 
@@ -157,6 +242,11 @@ class ReplayBuffer:
         state = {k: (getattr(self, k)[:, :used] if getattr(self, k).dim() > 1 else getattr(self, k)).contiguous()
                  for k in self._STATE}
         state["row_capacity"] = torch.tensor(self.row_capacity)
+        if self.frames is not None:
+            held = int(self.frames.count.max().clamp(max=self.frames.capacity)) if self.num_rows else 0
+            state.update(frames=self.frames.frames[:, :held].contiguous(), frame_count=self.frames.count,
+                         frame_of=self.frame_of[:, :used].contiguous(), live_from=self.live_from,
+                         pending_frame=self.pending_frame)
         return state
 
     def load_state_dict(self, state: dict[str, Tensor]) -> None:
@@ -172,3 +262,12 @@ class ReplayBuffer:
                 target[:, :value.shape[1]] = value
             else:
                 target.copy_(value)
+        if self.frames is not None:
+            if "frames" not in state:
+                raise OGPOError("the replay buffer checkpoint holds no camera frames, but this run observes images; "
+                                "resume it with the config it was saved under")
+            self.frames.frames[:, :state["frames"].shape[1]] = state["frames"].to(self.device)
+            self.frames.count.copy_(state["frame_count"])
+            self.frame_of[:, :state["frame_of"].shape[1]] = state["frame_of"].to(self.device)
+            self.live_from.copy_(state["live_from"])
+            self.pending_frame.copy_(state["pending_frame"])

@@ -335,3 +335,87 @@ def test_sample_obs_draws_only_stored_steps_after_wrapping():
     torch.manual_seed(0)
     drawn = set(buffer.sample_obs(2000)[:, 0].tolist())
     assert drawn == {rec.code(0, t) for t in range(3, 11)} | {rec.code(1, t) for t in range(5)}
+
+
+# ------------------------------------------------------------------------------ camera frames (image observations)
+
+FRAME = (2, 4, 4, 3)  # [V cameras, Hi, Wi, RGB]
+
+
+def frame_of_id(ids: torch.Tensor) -> torch.Tensor:
+    """[k] integer ids -> [k, *FRAME] uint8 frames that encode them (low byte, high byte, then the camera index)."""
+    frames = torch.zeros(len(ids), *FRAME, dtype=torch.uint8)
+    frames[..., 0] = (ids % 256).to(torch.uint8)[:, None, None, None]
+    frames[..., 1] = (ids // 256).to(torch.uint8)[:, None, None, None]
+    frames[..., 2] = torch.arange(FRAME[0], dtype=torch.uint8)[None, :, None, None]
+    return frames
+
+
+def id_of_frame(frames: torch.Tensor) -> torch.Tensor:
+    assert torch.equal(frames[..., 2], torch.arange(FRAME[0], dtype=torch.uint8)[None, :, None, None].expand_as(frames[..., 2]))
+    return frames[:, 0, 0, 0, 0].long() + 256 * frames[:, 0, 0, 0, 1].long()
+
+
+def fill_with_frames(buffer: ReplayBuffer, lengths: list[int], seed: int = 0, fault_every: int = 0) -> None:
+    """Episodes of the given lengths in every row; each observation's id is its obs value and its frame's code.
+    Even-numbered episodes succeed; every `fault_every`-th episode is cut by `close_episodes` instead."""
+    gen = torch.Generator().manual_seed(seed)
+    rows = torch.arange(buffer.num_rows)
+    next_id = 1 + rows * 10_000
+    for episode, length in enumerate(lengths):
+        for t in range(length):
+            ids, next_ids = next_id.clone(), next_id + 1
+            ended = t == length - 1
+            faulted = ended and fault_every and episode % fault_every == 0
+            done = torch.full((len(rows),), bool(ended and not faulted))
+            buffer.add(rows, ids[:, None].float(), torch.randn(len(rows), 1, generator=gen), torch.zeros(len(rows)),
+                       done, torch.zeros(len(rows), dtype=torch.bool), next_ids[:, None].float(),
+                       torch.full((len(rows),), episode % 2 == 0), frame_of_id(ids), frame_of_id(next_ids))
+            next_id = next_ids
+        if faulted:
+            buffer.close_episodes(rows)
+        next_id = next_id + 1  # the next episode's reset observation is a new id
+
+
+@pytest.mark.parametrize("lengths", [[7, 30, 3, 25, 1, 40] * 4, [3] * 60], ids=["mixed", "short"])
+def test_frames_are_stored_once_and_always_match_their_observations(lengths):
+    buffer = ReplayBuffer(3, 3 * 64, 1, 1, frame_shape=FRAME)  # rings wrap: ~300 steps per row into 64 slots
+    fill_with_frames(buffer, lengths, fault_every=3)
+    for horizon in (1, 4):
+        batch = buffer.sample(512, horizon, 0.9)
+        assert batch.images.dtype == torch.uint8 and batch.images.shape == (512, *FRAME)
+        assert torch.equal(id_of_frame(batch.images), batch.obs[:, 0].long())  # the frame of s_t
+        assert torch.equal(id_of_frame(batch.next_images), batch.next_obs[:, 0].long())  # and of s_{t+L}
+    obs, images = buffer.sample_states(256)
+    assert torch.equal(id_of_frame(images), obs[:, 0].long())
+    if lengths[0] == 3:  # 3-step episodes take 4 frames a step's 3: the frame ring wraps before the step ring
+        assert len(buffer) < 3 * 64 and int(buffer.count.min()) > 64
+    success = buffer.sample(256, 2, 0.9, successful_only=True)  # flags of steps that lost their frames are cleared
+    assert torch.equal(id_of_frame(success.images), success.obs[:, 0].long())
+    assert torch.equal(id_of_frame(success.next_images), success.next_obs[:, 0].long())
+
+
+def test_a_stored_transition_costs_at_most_1_05x_its_frame_bytes():
+    capacity, rows = 10_000, 4
+    buffer = ReplayBuffer(rows, capacity, 9, 7, frame_shape=(1, 96, 96, 3))
+    frame_bytes = 96 * 96 * 3
+    stored_frame_bytes = buffer.frames.frames.numel() * buffer.frames.frames.element_size() / capacity
+    assert stored_frame_bytes <= 1.05 * frame_bytes + frame_bytes * rows / capacity  # one frame of rounding per row
+    assert buffer.frames.frames.dtype == torch.uint8 and buffer.obs.dtype == torch.float32  # no float image copy
+
+
+def test_frames_survive_a_state_dict_round_trip():
+    buffer = ReplayBuffer(2, 2 * 32, 1, 1, frame_shape=FRAME)
+    fill_with_frames(buffer, [5, 9, 12, 4, 8])
+    again = ReplayBuffer(2, 2 * 32, 1, 1, frame_shape=FRAME)
+    again.load_state_dict(buffer.state_dict())
+    torch.manual_seed(3)
+    first = buffer.sample(128, 3, 0.9)
+    torch.manual_seed(3)
+    second = again.sample(128, 3, 0.9)
+    assert torch.equal(first.images, second.images) and torch.equal(first.next_images, second.next_images)
+    with pytest.raises(OGPOError, match="holds no camera frames"):
+        again.load_state_dict(ReplayBuffer(2, 2 * 32, 1, 1).state_dict())
+    with pytest.raises(OGPOError, match="pass images and next_images"):
+        again.add(torch.tensor([0]), torch.zeros(1, 1), torch.zeros(1, 1), torch.zeros(1), torch.tensor([False]),
+                  torch.tensor([False]), torch.zeros(1, 1), torch.tensor([False]))

@@ -30,6 +30,8 @@ class DemoSet:
     """[N, S] simulator states of every step where the source has them (robomimic `states`), for replay."""
     model_xml: str | None = None
     """MJCF XML of the simulator model the episodes ran in (robomimic's per-demo `model_file`), for replay."""
+    images: dict[str, np.ndarray] | None = None
+    """Camera name -> [N, H, W, 3] uint8 frames of every step (image observations), where the source has them."""
 
     def __post_init__(self) -> None:
         self.observations = np.asarray(self.observations, dtype=np.float32)
@@ -53,6 +55,10 @@ class DemoSet:
                             + "; drop empty episodes before training")
         if len(self.success) != len(self.episode_ends):
             raise OGPOError(f"{where}: {len(self.success)} success flags for {len(self.episode_ends)} episodes")
+        for camera, frames in (self.images or {}).items():
+            if frames.dtype != np.uint8 or frames.ndim != 4 or len(frames) != n or frames.shape[-1] != 3:
+                raise OGPOError(f"{where}: images {camera!r} must be [{n}, H, W, 3] uint8 (one RGB frame per step), "
+                                f"got {frames.shape} {frames.dtype}; convert them with np.uint8 in 0-255")
         for name in ("observations", "actions", "rewards"):
             bad = ~np.isfinite(getattr(self, name)).reshape(n, -1).all(1)
             if bad.any():
@@ -128,4 +134,5 @@ class DemoSet:
             self.observations[steps], self.actions[steps], self.rewards[steps], np.cumsum(lengths),
             self.success[keep], self.source, self.env_meta,
             None if self.sim_states is None else self.sim_states[steps], self.model_xml,
+            None if self.images is None else {camera: frames[steps] for camera, frames in self.images.items()},
         )
