@@ -137,6 +137,10 @@ SCRIPT_SETTINGS = {
                                    "critic.lr": 4.5e-5},
     ("square", "cpu", "ogpo+"): {"actor.advantage": "conservative", "critic.lr": 3e-4},
     ("lift", "paper", "ogpo+"): {"actor.advantage": "vanilla", "policy.horizon": 4, "critic.discount": 0.99},
+    ("kitchen-mixed", "paper", "ogpo+"): {"pretrain.clip_threshold": 0.0, "actor.advantage": "conservative",
+                                          "actor.critic_on_success": False, "actor.bc_weight": 1.0},
+    ("kitchen-complete", "cpu", "ogpo+"): {"pretrain.clip_threshold": 0.0, "actor.advantage": "conservative"},
+    ("kitchen-partial", "cpu", "dsrl"): {"pretrain.clip_threshold": 0.0, "actor.advantage": "vanilla"},
 }
 
 

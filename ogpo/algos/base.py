@@ -63,7 +63,11 @@ def compile_networks(algo: "Algorithm", how: str) -> None:
 
 
 def concat_batches(a: SequenceBatch, b: SequenceBatch) -> SequenceBatch:
-    return SequenceBatch(*(torch.cat([getattr(a, f), getattr(b, f)]) for f in SequenceBatch.__dataclass_fields__))
+    def joined(name: str) -> Tensor | None:
+        first, second = getattr(a, name), getattr(b, name)
+        return None if first is None else torch.cat([first, second])  # frames are absent from both or neither
+
+    return SequenceBatch(*(joined(name) for name in SequenceBatch.__dataclass_fields__))
 
 
 class Algorithm:

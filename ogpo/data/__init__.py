@@ -92,7 +92,7 @@ def _not_found(candidates: list[Path], task: Task | None) -> OGPOError:
             + (f"; its public data set(s): {', '.join(task.datasets)} (paths under a data-set root, which you may "
                f"pass instead of the data set itself)" if task.datasets else "") + ".")
     if task.expert is not None:
-        hint += f" Or write local demonstrations with `ogpo demos --task {task.name} --out demos.npz`."
+        hint += f" Or write local demonstrations with `ogpo demos --task {task.name} --out {task.demo_file}`."
     return OGPOError(f"demonstrations not found: looked for {looked}. {hint}")
 
 
@@ -135,7 +135,8 @@ def train_valid_split(num_episodes: int, valid_ratio: float = 0.1, seed: int = 0
 def write_demos(path: Path | str, demos: DemoSet) -> Path:
     """Write locally generated demonstrations in the format the file suffix names, so `read_demos` reads them back:
     `.npz` OGBench, `.hdf5` robomimic (environment from `demos.env_meta`, with robomimic's 90/10 `mask/train` and
-    `mask/valid`), `.zarr` diffusion_policy."""
+    `mask/valid`), `.zarr` diffusion_policy, and no suffix a Minari data-set directory (`.../D4RL/kitchen/mixed-v2`;
+    only for a `MinariDemoSet`, which keeps the final observations and infos a Minari episode holds)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if path.suffix == ".npz":
@@ -157,8 +158,17 @@ def write_demos(path: Path | str, demos: DemoSet) -> Path:
         from ogpo.data.dp_zarr import write_diffusion_policy_zarr
 
         write_diffusion_policy_zarr(path, demos)
+    elif not path.suffix:
+        from ogpo.data.minari import MinariDemoSet, write_minari
+
+        if not isinstance(demos, MinariDemoSet):
+            raise OGPOError(f"cannot write {path} as a Minari data set: a Minari episode keeps its final observation "
+                            f"and infos, which only demonstrations recorded as a MinariDemoSet (the Kitchen expert's) "
+                            f"carry; write a .npz, .hdf5 or .zarr file instead")
+        write_minari(path, demos.episodes, demos.env_meta or {})
     else:
-        raise OGPOError(f"cannot write demonstrations to {path}: use a .npz, .hdf5 or .zarr file name")
+        raise OGPOError(f"cannot write demonstrations to {path}: use a .npz, .hdf5 or .zarr file name, or a "
+                        f"directory name without a suffix for a Minari data set")
     return path
 
 

@@ -8,7 +8,7 @@ observation is included), `actions (T, A)`, `rewards (T,)`, `terminations (T,)`,
 plus `observations/achieved_goal/<task>` and `observations/desired_goal/<task>`.
 
 The `minari` package is not needed: it would rebuild the gymnasium env to decode spaces, which this reader has
-no use for.
+no use for. `write_minari` writes the same layout, for locally generated episodes (the Kitchen expert's).
 """
 
 from __future__ import annotations
@@ -16,6 +16,11 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -132,3 +137,62 @@ def read_minari(path: str | os.PathLike, obs_key: str = "observation") -> DemoSe
 
     return DemoSet(np.concatenate(obs), np.concatenate(actions), np.concatenate(rewards), np.cumsum(lengths),
                    np.array(success), f"{main_file} (Minari)", _read_metadata(main_file))
+
+
+EpisodeRecord = Mapping[str, np.ndarray]
+"""One episode as Minari stores it: hdf5 paths inside `episode_<i>` ("observations/observation", "actions",
+"infos/success", ...) -> arrays; observations and infos have T+1 rows (reset first), the rest T."""
+_STEP_KEYS = ("actions", "rewards", "terminations", "truncations")
+
+
+@dataclass
+class MinariDemoSet(DemoSet):
+    """A DemoSet that also keeps its episodes' full Minari records, which a DemoSet has no room for (the final
+    observation, goal entries, infos), so `write_demos` can write it as a Minari data set."""
+
+    episodes: tuple[EpisodeRecord, ...] = ()
+
+
+def _check_episode(index: int, episode: EpisodeRecord) -> int:
+    """The episode's step count T, after checking it has Minari's keys with T (steps) or T+1 (observations) rows."""
+    missing = [key for key in _STEP_KEYS if key not in episode]
+    if missing or not any(key.startswith("observations") for key in episode):
+        raise OGPOError(f"episode {index} lacks {', '.join(missing) or 'observations'}; a Minari episode needs "
+                        f"observations, actions, rewards, terminations and truncations")
+    steps = len(episode["actions"])
+    for key, value in episode.items():
+        rows = steps if key in _STEP_KEYS else steps + 1
+        if len(value) != rows:
+            raise OGPOError(f"episode {index}: `{key}` has {len(value)} rows, expected {rows} (T = {steps} steps; "
+                            f"observations and infos hold T+1 rows, the reset's first)")
+    return steps
+
+
+def write_minari(dataset_dir: str | os.PathLike, episodes: Sequence[EpisodeRecord], metadata: dict) -> Path:
+    """Write `episodes` as the Minari data set `dataset_dir` (`<root>/<dataset_id>`): `data/main_data.hdf5` with
+    one `episode_<i>` group per episode, and `data/metadata.json` (`metadata` plus total_episodes and
+    total_steps). The directory is built beside its destination and renamed into place, so a crash leaves no
+    half-written data set; an existing one is replaced."""
+    dataset_dir = Path(dataset_dir)
+    if not episodes:
+        raise OGPOError(f"cannot write the Minari data set {dataset_dir}: there are no episodes")
+    lengths = [_check_episode(i, episode) for i, episode in enumerate(episodes)]
+    dataset_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{dataset_dir.name}-", dir=dataset_dir.parent))
+    try:
+        (staging / "data").mkdir()
+        with h5py.File(staging / "data" / MAIN_FILE, "w") as file:
+            for i, (episode, steps) in enumerate(zip(episodes, lengths)):
+                group = file.create_group(f"episode_{i}")
+                group.attrs["id"], group.attrs["total_steps"] = i, steps
+                for key, value in episode.items():
+                    group.create_dataset(key, data=value)  # "a/b" keys make the nested groups
+        meta = {**metadata, "total_episodes": len(episodes), "total_steps": int(sum(lengths))}
+        (staging / "data" / METADATA_FILE).write_text(json.dumps(meta, indent=2))
+        if dataset_dir.exists():
+            shutil.rmtree(dataset_dir)
+        staging.rename(dataset_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return dataset_dir

@@ -6,6 +6,11 @@ with `actions (T, A)`, `states (T, S)` (flattened MuJoCo sim states), `rewards (
 `obs/<key> (T, d)` and `next_obs/<key> (T, d)`. Optional `mask/<filter>` datasets list demo names as byte
 strings (`train`, `valid`, the MH quality splits such as `better_operator_1`), which `filter` selects.
 
+Image data sets (robomimic's `image_v15.hdf5`, made by `dataset_states_to_obs.py --camera_names ...`) add one
+`obs/<camera>_image (T, H, W, 3)` uint8 array per camera (robosuite's observation name; frames upright, robosuite's
+bottom-up render flipped) and record the cameras in `env_args` (`camera_names`, `camera_heights`, `camera_widths`,
+`use_camera_obs`), which robomimic's image policies read to render the same views in their rollouts.
+
 robomimic stores robosuite's sparse reward, 1 on steps where the task is solved and 0 elsewhere. ogpo tasks use
 -1 per step until success and 0 on success steps, so the reader converts (0 where the file has 1, else -1) and
 the writer converts back, which makes a round trip exact.
@@ -31,6 +36,12 @@ OBJECT_KEY = "object"
 `object-state` (stored as `object`)."""
 
 _DEMO_NAME = re.compile(r"demo_(\d+)")
+
+IMAGE_SUFFIX = "_image"
+"""robosuite names a camera's RGB observation `<camera>_image`; robomimic stores it under that name in `obs`."""
+IMAGE_COMPRESSION = "gzip"
+"""Written image arrays are gzip-compressed (dataset_states_to_obs.py --compress), one chunk per frame so that
+reading a window of steps decompresses only those frames; h5py and robomimic decompress transparently."""
 
 
 def default_obs_keys(obs_group: h5py.Group) -> list[str]:
@@ -85,9 +96,46 @@ def _array(demo: h5py.Group, key: str, path: str) -> np.ndarray:
     return demo[key][()]
 
 
+def file_cameras(obs_group: h5py.Group) -> list[str]:
+    """The cameras whose frames a demo's `obs` group holds (`<camera>_image` keys), sorted."""
+    return sorted(key[: -len(IMAGE_SUFFIX)] for key in obs_group if key.endswith(IMAGE_SUFFIX))
+
+
+def _camera_frames(demo: h5py.Group, camera: str, path: str) -> np.ndarray:
+    """[T, H, W, 3] uint8 frames of `camera` in one demo, with an error naming the cameras the file does have."""
+    key = f"obs/{camera}{IMAGE_SUFFIX}"
+    if key not in demo:
+        cameras = file_cameras(demo["obs"])
+        have = (f"its cameras are {', '.join(cameras)}" if cameras
+                else "it has no camera images at all (a low-dim file)")
+        raise OGPOError(
+            f"{path}: {demo.name} has no `{key}`, so camera {camera!r} cannot be read; {have}. Pass cameras= "
+            f"from those, or render the images into the file with robomimic's dataset_states_to_obs.py --dataset "
+            f"{path} --camera_names {camera} --camera_height 84 --camera_width 84 (robomimic's image data sets use "
+            f"agentview and robot0_eye_in_hand at 84x84)."
+        )
+    frames = demo[key][()]
+    if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        raise OGPOError(f"{path}: {demo.name}/{key} is {frames.shape} {frames.dtype}, not RGB frames [T, H, W, 3] "
+                        f"uint8; it is a depth map or not an image observation.")
+    return frames
+
+
+def _concatenate_frames(per_demo: list[np.ndarray], camera: str, path: str) -> np.ndarray:
+    """[N, H, W, 3] frames of every demo, refusing demos rendered at different sizes."""
+    sizes = sorted({frames.shape[1:3] for frames in per_demo})
+    if len(sizes) > 1:
+        raise OGPOError(f"{path}: camera {camera!r} has frames of sizes {sizes} in different demos; a data set's "
+                        f"images must share one size (re-render them with one --camera_height/--camera_width).")
+    return np.concatenate(per_demo)
+
+
 def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
-                        obs_keys: list[str] | None = None) -> DemoSet:
+                        obs_keys: list[str] | None = None, cameras: tuple[str, ...] = ()) -> DemoSet:
     """Load a robomimic hdf5 as a DemoSet whose observations concatenate `obs_keys` (default: the low-dim order).
+
+    `cameras` (e.g. ("agentview", "robot0_eye_in_hand")) are read from `obs/<camera>_image` into `images`; none by
+    default, since an image file's frames take far more memory than its low-dim observations.
 
     success[e] is whether the episode reached a file reward >= 1. `dones` does not say it: robomimic's done mode 2
     (the usual one) also marks the last step of every episode, failed or not. `env_meta` is the parsed
@@ -107,6 +155,7 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
         except ValueError as exc:
             raise OGPOError(f"{path}: attribute data.env_args is not valid JSON; the file is damaged.") from exc
         obs, actions, rewards, lengths, success, states, model_xml = [], [], [], [], [], [], None
+        frames = {camera: [] for camera in cameras}  # camera -> [T, H, W, 3] per demo
         for name in _demo_names(path, file, filter):
             demo = data[name]
             if "obs" not in demo:
@@ -116,11 +165,15 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
             parts = [_array(demo, f"obs/{key}", path) for key in keys]
             act = _array(demo, "actions", path)  # [T, A]
             file_reward = _array(demo, "rewards", path).reshape(-1)  # [T]
+            for camera in cameras:
+                frames[camera].append(_camera_frames(demo, camera, path))
             steps = len(act)
-            if steps == 0 or any(len(p) != steps for p in parts) or len(file_reward) != steps:
+            if (steps == 0 or any(len(p) != steps for p in parts) or len(file_reward) != steps
+                    or any(len(f[-1]) != steps for f in frames.values())):
                 raise OGPOError(f"{path}: {demo.name} has arrays of different lengths or no steps "
                                 f"(actions {steps}, rewards {len(file_reward)}, obs "
-                                f"{[len(p) for p in parts]}); the file is damaged.")
+                                f"{[len(p) for p in parts]}, images {[len(f[-1]) for f in frames.values()]}); "
+                                f"the file is damaged.")
             if model_xml is None and "model_file" in demo.attrs:
                 model_xml = str(demo.attrs["model_file"])
             obs.append(np.concatenate([p.reshape(steps, -1) for p in parts], axis=1))  # [T, O]
@@ -130,10 +183,12 @@ def read_robomimic_hdf5(path: str | os.PathLike, filter: str | None = None,
             success.append(bool((file_reward >= 1).any()))
             states.append(demo["states"][()] if "states" in demo else None)
 
-    source = f"{path} (robomimic hdf5" + (f", filter {filter}" if filter else "") + ")"
+    source = (f"{path} (robomimic hdf5" + (f", filter {filter}" if filter else "")
+              + (f", cameras {', '.join(cameras)}" if cameras else "") + ")")
     sim_states = np.concatenate(states) if all(s is not None for s in states) else None  # [N, S]
+    images = {camera: _concatenate_frames(per_demo, camera, path) for camera, per_demo in frames.items()} or None
     return DemoSet(np.concatenate(obs), np.concatenate(actions), np.concatenate(rewards), np.cumsum(lengths),
-                   np.array(success), source, env_meta, sim_states, model_xml)
+                   np.array(success), source, env_meta, sim_states, model_xml, images)
 
 
 def low_dim_obs_keys(num_robots: int, obs_dim: int) -> list[tuple[str, int]]:
@@ -141,6 +196,34 @@ def low_dim_obs_keys(num_robots: int, obs_dim: int) -> list[tuple[str, int]]:
     arms = (SINGLE_ARM_KEYS + TWO_ARM_KEYS)[: 3 * num_robots]
     widths = dict(zip(SINGLE_ARM_KEYS + TWO_ARM_KEYS, (3, 4, 2) * 2))
     return [(key, widths[key]) for key in arms] + [(OBJECT_KEY, obs_dim - 9 * num_robots)]
+
+
+def camera_env_args(env_args: dict, images: dict[str, np.ndarray]) -> dict:
+    """`env_args` with the camera fields dataset_states_to_obs.py records for image observations of `images`' cameras
+    ([N, H, W, 3] frames each), so robomimic's image policies render the same views at the same size in rollouts.
+
+    Sizes are single numbers as robomimic writes them when every camera shares one, else per-camera lists (which
+    robosuite also takes). ogpo's own envs drop these fields: its policies render on demand (RobomimicEnv).
+    """
+    heights = [int(frames.shape[1]) for frames in images.values()]
+    widths = [int(frames.shape[2]) for frames in images.values()]
+    kwargs = {
+        **env_args["env_kwargs"], "use_camera_obs": True, "has_offscreen_renderer": True, "camera_depths": False,
+        "camera_names": list(images),
+        "camera_heights": heights[0] if len(set(heights)) == 1 else heights,
+        "camera_widths": widths[0] if len(set(widths)) == 1 else widths,
+    }
+    return {**env_args, "env_kwargs": kwargs}
+
+
+def _write_camera_frames(demo: h5py.Group, camera: str, frames: np.ndarray) -> None:
+    """One episode's [T, H, W, 3] frames as `obs/<camera>_image` and, shifted by one step, `next_obs/<camera>_image`
+    (repeating the last frame, as the low-dim `next_obs`)."""
+    chunks = (1, *frames.shape[1:])
+    key = f"{camera}{IMAGE_SUFFIX}"
+    demo.create_dataset(f"obs/{key}", data=frames, chunks=chunks, compression=IMAGE_COMPRESSION)
+    demo.create_dataset(f"next_obs/{key}", data=np.concatenate([frames[1:], frames[-1:]]), chunks=chunks,
+                        compression=IMAGE_COMPRESSION)
 
 
 def write_robomimic_hdf5(
@@ -160,7 +243,9 @@ def write_robomimic_hdf5(
     `next_obs` is each episode's observations shifted by one, repeating its last row, since the observation
     after the final action is not in a DemoSet. Rewards must follow the ogpo convention (-1, or 0 on success
     steps), and an episode is marked successful exactly when it has a 0 reward, since robomimic encodes success
-    in the reward alone.
+    in the reward alone. `demos.images` (camera -> frames), where set, become robomimic's image observations
+    `obs/<camera>_image` (and `next_obs/`, likewise shifted), and `env_args` gains their camera fields
+    (`camera_env_args`).
     """
     path = os.fspath(path)
     widths = [width for _, width in obs_keys]
@@ -182,6 +267,9 @@ def write_robomimic_hdf5(
     if states is not None and [len(s) for s in states] != (ends - starts).tolist():
         raise OGPOError(f"cannot write {path}: states must be one [T_e, S] array per episode, one row per step.")
 
+    if demos.images:
+        env_args = camera_env_args(env_args, demos.images)
+
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
     tmp_path = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.tmp")
@@ -199,6 +287,8 @@ def write_robomimic_hdf5(
                 for (key, _), lo, hi in zip(obs_keys, columns[:-1], columns[1:]):
                     demo.create_dataset(f"obs/{key}", data=obs[:, lo:hi])
                     demo.create_dataset(f"next_obs/{key}", data=next_obs[:, lo:hi])
+                for camera, frames in (demos.images or {}).items():
+                    _write_camera_frames(demo, camera, frames[start:end])
                 demo.create_dataset("actions", data=demos.actions[start:end])
                 demo.create_dataset("rewards", data=(demos.rewards[start:end] == 0.0).astype(np.float64))
                 dones = (demos.rewards[start:end] == 0.0).astype(np.int64)

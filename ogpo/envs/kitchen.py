@@ -14,7 +14,10 @@ return is the number of subtasks it completed, 0-4 (D4RL's normalised score x 4)
 Minari data sets record, since they were stepped through this env. Success is all four subtasks done, where the
 env terminates. The step limit is D4RL's 280 (the env's registered default too).
 
-Demonstrations: Minari `D4RL/kitchen/{complete,mixed,partial}-v2`, one task per data set. No scripted expert.
+Demonstrations: Minari `D4RL/kitchen/{complete,mixed,partial}-v2`, one task per data set, or, without the
+download, the local scripted IK expert (`ogpo.envs.kitchen_expert`): `ogpo demos --task kitchen-mixed --out DIR`
+writes DIR/D4RL/kitchen/mixed-v2 in the same Minari layout, with the same three regimes (complete: every
+episode does the four subtasks; partial: some stop after 1-3; mixed: never the mixed task's four).
 
 Measured here (2 shared cores, one process, uniform random actions, through the wrapper): ~470 env steps/s.
 """
@@ -28,7 +31,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 
-from ogpo.envs.registry import Task, register, render_kwargs
+from ogpo.envs.kitchen_expert import kitchen_demos
+from ogpo.envs.registry import Task, both_presets, register, render_kwargs, with_ogpo_recipe
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 59, 9, 280
 
@@ -92,6 +96,10 @@ def _make_env(subtasks: tuple[str, ...], render: bool = False) -> gymnasium.Env:
     return _KitchenConvention(env, subtasks)
 
 
+# scripts/ogpo/kitchen.sh: no BC clipping for every method (the BC start trains its full length); OGPO runs
+# conservative advantages and no critic updates on the success buffer.
+_DEFAULTS = both_presets({"pretrain.clip_threshold": 0.0})
+
 for _name, _spec in _TASKS.items():
     register(Task(
         name=_name,
@@ -105,6 +113,10 @@ for _name, _spec in _TASKS.items():
             f"number of subtasks ({', '.join(_spec.subtasks)}) newly completed at the step (return = subtasks "
             f"done, 0-4); success = all four, which ends the episode"
         ),
-        demo_source=f"Minari {_spec.dataset} ({_spec.description})",
+        demo_source=f"Minari {_spec.dataset} ({_spec.description}), or the local scripted IK expert in that layout",
         datasets=(_spec.dataset,),
+        expert=functools.partial(kitchen_demos, _name, _spec.subtasks, _spec.dataset),
+        demo_file=_spec.dataset,
+        defaults=_DEFAULTS,
+        algo_defaults=with_ogpo_recipe({}, {"actor.advantage": "conservative", "actor.critic_on_success": False}),
     ))

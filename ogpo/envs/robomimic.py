@@ -186,6 +186,18 @@ class RobomimicEnv(gymnasium.Env):
         frame = self.sim_env.sim.render(RENDER_SIZE, RENDER_SIZE, camera_name=self.spec_.video_camera)
         return np.ascontiguousarray(frame[::-1])
 
+    # ---- camera frames of image demonstrations (robosuite_experts.expert_image_demos) ----------------------------
+    def camera_image(self, camera: str, size: int) -> np.ndarray:
+        """[size, size, 3] uint8 RGB frame of robosuite camera `camera` in the current state, as robosuite's
+        `<camera>_image` observation renders it, flipped upright as robomimic's image data sets store it (MuJoCo
+        renders bottom-up; robomimic reverses the rows). Needs the render env (`render=True`)."""
+        cameras = self.sim_env.sim.model.camera_names
+        if camera not in cameras:
+            raise OGPOError(f"robosuite {self.spec_.env_name} has no camera {camera!r}; its cameras are "
+                            f"{', '.join(cameras)}")
+        frame = self.sim_env.sim.render(size, size, camera_name=camera)
+        return np.ascontiguousarray(frame[::-1])
+
     def sim_state(self) -> np.ndarray:
         """MuJoCo's flattened state, what robomimic files store as `states`."""
         return np.asarray(self.sim_env.sim.get_state().flatten(), dtype=np.float64)

@@ -31,6 +31,9 @@ Measured with `expert_demos(name, 50, seed=0)` at the default noise std (0.1), o
     square   50/50     113.9 / 87 / 181 (400)                    1.07 s
 
 At noise std 0.2 (20 episodes, seed 0) lift and can still succeed 20/20, square 18/20 (mean length 226).
+
+`expert_image_demos` records the same episodes with camera frames (robomimic's image observations); rendering
+them, not simulating, then sets the pace (see its docstring).
 """
 
 from __future__ import annotations
@@ -401,20 +404,67 @@ def expert_demos(name: str, num_episodes: int, seed: int, noise_std: float = DEF
     Recording conventions (seeds, noise, what each step records): `ogpo.envs.experts.rollout_demos`, here with
     the MuJoCo state of every step; an episode stops at success or the task's step limit.
     """
+    return _roll_expert(name, num_episodes, seed, noise_std)
+
+
+IMAGE_SIZE = 96
+"""Default side of recorded camera frames (diffusion_policy's image tasks; robomimic's image data sets use 84)."""
+
+
+def expert_image_demos(name: str, num_episodes: int, seed: int, cameras: tuple[str, ...] = ("agentview",),
+                       size: int = IMAGE_SIZE, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
+    """`expert_demos` that also records each step's frame of every camera in `cameras`, [size, size, 3] uint8,
+    upright as robomimic's image data sets store them; written by `write_demos(..., ".hdf5")` they form a robomimic
+    image file (`obs/<camera>_image` and `env_args` camera fields).
+
+    The frames are rendered in the state each step's observation was taken in, and rendering leaves the
+    simulation untouched, so the episodes are exactly `expert_demos`'s. Rendering needs an offscreen OpenGL
+    backend (chosen here; EGL or OSMesa without a display) and costs far more than simulating: with Mesa's
+    software EGL on a shared CPU core, about 7 frames/s at 84 or 96 pixels, so a 32-step lift episode takes ~5 s.
+    Stored gzip-compressed by the robomimic writer, a 96x96 agentview frame takes about 11 KB (27.6 KB raw),
+    written twice per step (`obs` and `next_obs`).
+    """
+    from ogpo.video import prepare_rendering
+
+    if not cameras:
+        raise OGPOError("expert_image_demos needs at least one camera (e.g. cameras=('agentview',)); for "
+                        "demonstrations without images use expert_demos")
+    prepare_rendering(get_task(name))
+    return _roll_expert(name, num_episodes, seed, noise_std, cameras, size)
+
+
+def _roll_expert(name: str, num_episodes: int, seed: int, noise_std: float, cameras: tuple[str, ...] = (),
+                 size: int = IMAGE_SIZE) -> DemoSet:
+    """The expert's rollouts, with `cameras`' frames (rendered before each step's action) when any are given."""
     if name not in EXPERTS:
         raise OGPOError(f"no scripted robosuite expert for task {name!r}; there are experts for {', '.join(EXPERTS)}")
     import robosuite  # the task's env has imported it already
 
+    from ogpo.data.robomimic_hdf5 import camera_env_args
+
     task = get_task(name)
-    env = task.make_env()
+    env = task.make_render_env() if cameras else task.make_env()
     expert = EXPERTS[name](env.sim_env)
+    frames = {camera: [] for camera in cameras}  # camera -> [H, W, 3] per recorded step
+
+    def act(obs, info) -> np.ndarray:
+        # rollout_demos asks for one action per recorded step, in the state its observation came from.
+        for camera in cameras:
+            frames[camera].append(env.camera_image(camera, size))
+        return expert.act()
+
     # The model is compiled once per env (`hard_reset=False`), so one MJCF serves every episode as `model_file`.
     model_xml = env.sim_env.sim.model.get_xml()
+    views = f", {'/'.join(cameras)} {size}x{size} images" if cameras else ""
+    env_meta = {**env.env_args, "env_version": robosuite.__version__}
     demos = rollout_demos(
-        env, lambda obs, info, seed: expert.reset(), lambda obs, info: expert.act(), num_episodes, seed, noise_std,
+        env, lambda obs, info, seed: expert.reset(), act, num_episodes, seed, noise_std,
         task.max_episode_steps, (-1.0, 1.0),
         (f"{name} robosuite scripted expert demonstrations ({num_episodes} episodes, seed {seed}, "
-         f"noise std {noise_std})"),
-        sim_state=env.sim_state, env_meta={**env.env_args, "env_version": robosuite.__version__},
+         f"noise std {noise_std}{views})"),
+        sim_state=env.sim_state, env_meta=env_meta,
     )
-    return dataclasses.replace(demos, model_xml=model_xml)
+    if not cameras:
+        return dataclasses.replace(demos, model_xml=model_xml)
+    images = {camera: np.stack(frames[camera]) for camera in cameras}  # camera -> [N, size, size, 3]
+    return dataclasses.replace(demos, model_xml=model_xml, images=images, env_meta=camera_env_args(env_meta, images))
