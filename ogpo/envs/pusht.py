@@ -41,7 +41,7 @@ import numpy as np
 from ogpo import OGPOError
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.experts import rollout_demos
-from ogpo.envs.registry import RENDER_SIZE, Task, both_presets, register, with_ogpo_recipe
+from ogpo.envs.registry import RENDER_SIZE, Task, register, with_ogpo_recipe
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
 ARENA = 512.0
@@ -444,6 +444,12 @@ register(Task(
 ))
 
 
+_KEYPOINT_RECIPE = {"critic.discount": 0.95, "policy.obs_norm": "minmax", "policy.obs_clip": 2.0}
+# The cpu preset's 3x256 policy at lr 1e-4 on 100 demonstrations stays at 0.0 BC success through 20k steps (mean
+# best coverage 0.15); the paper's 4x512 at lr 3e-4 on 200 reaches 0.20 by 20k (README "Per-task recipes").
+_KEYPOINT_CPU_BC = {"policy.hidden_dim": 512, "policy.num_layers": 4, "pretrain.lr": 3e-4, "pretrain.num_demos": 200,
+                    "pretrain.max_steps": 60_000, "pretrain.eval_every": 2000}
+
 register(Task(
     name="pusht-keypoints",
     suite="pusht",
@@ -465,6 +471,6 @@ register(Task(
     from_dataset=keypoints_from_dataset,
     # scripts/ogpo/pusht.sh: discount 0.95 for every method; OGPO clones the success buffer at weight 0.1 and trains
     # no critic on it. Its wrapper scales observations by the fixed 2x/512 - 1; min-max over the demos is the near match.
-    defaults=both_presets({"critic.discount": 0.95, "policy.obs_norm": "minmax", "policy.obs_clip": 2.0}),
+    defaults={"paper": _KEYPOINT_RECIPE, "cpu": {**_KEYPOINT_RECIPE, **_KEYPOINT_CPU_BC}},
     algo_defaults=with_ogpo_recipe({}, {"actor.bc_weight": 0.1, "actor.critic_on_success": False}),
 ))
