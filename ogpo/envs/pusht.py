@@ -421,7 +421,7 @@ def scripted_keypoint_demos(num_episodes: int, seed: int, noise_std: float = DEF
     return demos.select_episodes(demos.success)
 
 
-register(Task(
+_STATE_TASK = register(Task(
     name="pusht",
     suite="pusht",
     obs_dim=OBS_DIM,
@@ -450,12 +450,10 @@ _KEYPOINT_RECIPE = {"critic.discount": 0.95, "policy.obs_norm": "minmax", "polic
 _KEYPOINT_CPU_BC = {"policy.hidden_dim": 512, "policy.num_layers": 4, "pretrain.lr": 3e-4, "pretrain.num_demos": 200,
                     "pretrain.max_steps": 60_000, "pretrain.eval_every": 2000}
 
-register(Task(
+register(replace(
+    _STATE_TASK,  # the same arena, actions and episode limit
     name="pusht-keypoints",
-    suite="pusht",
     obs_dim=KEYPOINT_OBS_DIM,
-    act_dim=ACT_DIM,
-    max_episode_steps=MAX_EPISODE_STEPS,
     make_env=_make_keypoint_env,
     make_render_env=functools.partial(_make_keypoint_env, render=True),
     reward="-1 per step, 0 on the step that reaches coverage > 0.95, which ends the episode (the authors' sparse reward)",
@@ -465,8 +463,6 @@ register(Task(
     ),
     expert=scripted_keypoint_demos,
     demo_file="demos.zarr",
-    action_low=0.0,
-    action_high=ARENA,
     datasets=("pusht/pusht_cchi_v7_replay.zarr",),
     from_dataset=keypoints_from_dataset,
     # scripts/ogpo/pusht.sh: discount 0.95 for every method; OGPO clones the success buffer at weight 0.1 and trains
