@@ -32,7 +32,7 @@ import gymnasium
 import numpy as np
 
 from ogpo.envs.kitchen_expert import kitchen_demos
-from ogpo.envs.registry import Task, both_presets, register, render_kwargs, with_ogpo_recipe
+from ogpo.envs.registry import Task, register, render_kwargs, with_ogpo_recipe
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 59, 9, 280
 
@@ -97,8 +97,9 @@ def _make_env(subtasks: tuple[str, ...], render: bool = False) -> gymnasium.Env:
 
 
 # scripts/ogpo/kitchen.sh: no BC clipping for every method (the BC start trains its full length); OGPO runs
-# conservative advantages and no critic updates on the success buffer.
-_DEFAULTS = both_presets({"pretrain.clip_threshold": 0.0})
+# conservative advantages and no critic updates on the success buffer. Without clipping, BC evaluations only log
+# progress: on CPU every 2000 steps (a 50-episode check costs ~14k env steps), not the cpu preset's 250.
+_DEFAULTS = {"paper": {"pretrain.clip_threshold": 0.0}, "cpu": {"pretrain.clip_threshold": 0.0, "pretrain.eval_every": 2000}}
 
 for _name, _spec in _TASKS.items():
     register(Task(
