@@ -168,6 +168,43 @@ def test_unfinished_bc_start_is_rebuilt(tmp_path, capsys):
     assert "bc: rebuild" in capsys.readouterr().out
 
 
+class SignalAfter30Steps:
+    """Stands in for `StopSignals`: a SIGTERM arrives before BC step 31."""
+
+    def __init__(self):
+        self.checks = 0
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @property
+    def requested(self):
+        self.checks += 1
+        return "SIGTERM" if self.checks > 30 else None
+
+
+def test_a_bc_start_stopped_by_a_signal_is_rebuilt(tmp_path, monkeypatch, capsys):
+    from ogpo import Interrupted
+    from ogpo.config import build_config
+    from ogpo.pipeline import generate_demos
+    from ogpo.train import pretrain as bc_module
+
+    (tmp_path / "grid.toml").write_text(GRID)
+    bc = tmp_path / "out" / "toy-bimodal" / "bc"
+    bc.mkdir(parents=True)
+    cfg = build_config("cpu", task="toy-bimodal", overrides={k: v for k, v in SMALL.items() if k.startswith(("pretrain", "policy"))})
+    demos = generate_demos("toy-bimodal", 50, 0, bc)
+    monkeypatch.setattr(bc_module, "StopSignals", SignalAfter30Steps)
+    with pytest.raises(Interrupted):
+        bc_module.pretrain(cfg, bc, demos, progress=False)
+    assert load_checkpoint(bc, groups=())[0]["kind"] == "bc-stopped"
+    assert main(sweep_args(tmp_path / "grid.toml", tmp_path / "out", "--local", "--dry-run")) == 0
+    assert "bc: rebuild" in capsys.readouterr().out
+
+
 def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatch, capsys):
     from ogpo import sweep
 
