@@ -269,6 +269,31 @@ def test_pusht_keypoints_env_pays_the_sparse_reward(envs) -> None:
     assert (reward, info["success"], terminated) == (0.0, True, True)
 
 
+def test_pusht_evaluation_scores_each_episodes_best_coverage() -> None:
+    from ogpo.envs.vector import VecEnv
+
+    vec = VecEnv(get_task("pusht-keypoints"), num_envs=2, seed=0)
+    vec.start(1)
+    best, finished = np.zeros(2), []
+    while not vec.all_idle:  # hold the agent still: the block never moves, so its coverage stays the reset's
+        out = vec.step_chunk(np.repeat(vec.obs[:, None, 18:20], 4, axis=1))
+        finished += out.finished
+    vec.close()
+    for record in finished:
+        assert record.score is not None and 0.0 <= record.score < 0.95 and not record.success
+    env = get_task("pusht-keypoints").make_env()
+    for record in finished:  # the same reset, stepped in place, covers the goal by exactly that much
+        obs, _ = env.reset(seed=record_seed(record))
+        _, _, _, _, info = env.step(obs[18:20])
+        assert record.score == pytest.approx(info["coverage"], abs=1e-6)
+
+
+def record_seed(record) -> int:
+    from ogpo.envs.registry import episode_seed
+
+    return episode_seed(0, record.env_index, record.episode_index)
+
+
 def test_public_pusht_zarr_reads_as_keypoints_with_sparse_rewards(tmp_path: Path) -> None:
     import zarr
 

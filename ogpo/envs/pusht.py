@@ -70,6 +70,7 @@ class _PushTConvention(gymnasium.Wrapper):
         action = np.clip(np.asarray(action, dtype=np.float64), 0.0, ARENA)
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["success"] = bool(info["is_success"])
+        info["score"] = float(info["coverage"])  # diffusion_policy's metric: an episode's best coverage
         return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated), info
 
 

@@ -3,7 +3,9 @@
 A task's environment is a gymnasium env that follows one convention: `step` returns
 `(obs, reward, terminated, truncated, info)` with `info["success"]` a bool, the reward already in the task's
 convention (e.g. -1 per step until success) and `terminated` set when the episode ends early (e.g. at
-success). The episode limit is enforced by `VecEnv`, so wrappers need not truncate.
+success). The episode limit is enforced by `VecEnv`, so wrappers need not truncate. A task may also report a
+graded `info["score"]` (Push-T: the block's coverage of the goal); evaluation logs its per-episode best as
+`eval/score`.
 """
 
 from __future__ import annotations

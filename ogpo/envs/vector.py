@@ -39,6 +39,8 @@ class EpisodeRecord:
     length: int
     fault: str | None = None
     """The simulator fault that ended the episode (then it counts as failed), or None."""
+    score: float | None = None
+    """The best `info["score"]` of the episode's steps, for tasks that report one (Push-T: coverage), else None."""
     frames: list | None = field(default=None, repr=False, compare=False)
     """Rendered frames [H, W, 3] uint8, from the reset on, if `VecEnv.film_episodes` chose this episode."""
 
@@ -76,7 +78,7 @@ def _finite(*values) -> bool:
 def _execute(env, command: tuple) -> tuple:
     """Run one command on one env; returns `(payload, fault)`, where `fault` describes a simulator fault (or is
     None). `("reset", seed, film)` -> (obs, frame); `("chunk", actions [h, A], steps_left, film)` -> the steps
-    taken, as tuples (next_obs, reward, terminated, truncated, success, frame), stopping at the episode's end, its
+    taken, as tuples (next_obs, reward, terminated, truncated, success, score, frame), stopping at the episode's end, its
     step limit or a fault, whose step is not returned. `frame` is `env.render()` with `film`, else None. ogpo's
     own errors (a misconfigured env) are not faults and propagate."""
     try:
@@ -98,7 +100,7 @@ def _execute(env, command: tuple) -> tuple:
             if not _finite(next_obs, reward):
                 return steps, "non-finite observation or reward"
             steps.append((next_obs, float(reward), bool(terminated), bool(truncated), bool(info.get("success", False)),
-                          env.render() if film else None))
+                          info.get("score"), env.render() if film else None))
             if terminated or truncated:
                 break
         return steps, None
@@ -252,6 +254,7 @@ class VecEnv:
         self._elapsed = np.zeros(num_envs, dtype=np.int64)
         self._return = np.zeros(num_envs, dtype=np.float64)
         self._success = np.zeros(num_envs, dtype=bool)
+        self._score = np.full(num_envs, np.nan)  # best info["score"] so far; NaN: the task reports none
         self.faults = 0
         """Simulator faults so far (episodes they ended and failed resets); `train/env_faults`."""
         self.fault_limit = fault_limit
@@ -347,7 +350,7 @@ class VecEnv:
                 self.episodes_started[i] += 1
                 self.obs[i] = obs
                 self.running[i] = True
-                self._elapsed[i], self._return[i], self._success[i] = 0, 0.0, False
+                self._elapsed[i], self._return[i], self._success[i], self._score[i] = 0, 0.0, False, np.nan
             for fault in failed.values():
                 self._count(fault)
             if not failed:
@@ -360,7 +363,8 @@ class VecEnv:
     def _end(self, out: ChunkSteps, i: int, fault: str | None) -> None:
         out.finished.append(EpisodeRecord(
             i, int(self.episodes_started[i]) - 1, bool(self._success[i]) and fault is None, float(self._return[i]),
-            int(self._elapsed[i]), fault, self._frames.pop(i, None),
+            int(self._elapsed[i]), fault, score=None if np.isnan(self._score[i]) else float(self._score[i]),
+            frames=self._frames.pop(i, None),
         ))
         if fault is not None:
             out.faulted.append(i)
@@ -384,7 +388,7 @@ class VecEnv:
         for i, (steps, fault) in results.items():
             h = len(steps or ())
             if h:
-                next_obs, rewards, terminated, truncated, success, frames = zip(*steps)
+                next_obs, rewards, terminated, truncated, success, scores, frames = zip(*steps)
                 next_obs, rewards, terminated, truncated, success = map(np.asarray, (next_obs, rewards, terminated,
                                                                                     truncated, success))
                 if i in self._frames:
@@ -402,6 +406,8 @@ class VecEnv:
                 self._elapsed[i] += h
                 self._return[i] += float(rewards.sum(dtype=np.float64))
                 self._success[i] = reached[-1]
+                if scores[0] is not None:
+                    self._score[i] = np.fmax(self._score[i], max(scores))
             if fault is not None:
                 self._end(out, i, fault)
                 faulted.append(i)

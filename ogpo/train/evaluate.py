@@ -2,7 +2,8 @@
 
 Protocol: `episodes` episodes spread over `num_envs` parallel envs, each episode reset with a fixed seed
 derived from `seed`, so every evaluation of a run sees the same initial states; the policy samples with its
-own generator, so evaluating never changes the training RNG. success_rate = successful episodes / episodes.
+own generator, so evaluating never changes the training RNG. success_rate = successful episodes / episodes;
+score (tasks that report `info["score"]`) = the mean over episodes of each episode's best score.
 """
 
 from __future__ import annotations
@@ -110,6 +111,7 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
         "eval/return": float(np.mean([r.ret for r in records])),
         "eval/length": float(np.mean([r.length for r in records])),
         "eval/env_faults": sum(r.fault is not None for r in records),
+        **({"eval/score": float(np.mean(scores))} if (scores := [r.score for r in records if r.score is not None]) else {}),
         **(probe.summary() if probe is not None else {}),
     }
 
