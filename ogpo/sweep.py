@@ -192,8 +192,9 @@ def bc_config(grid: Grid, task: str, extra: dict) -> RunConfig:
 
 
 def execution_overrides(task: str, overrides: dict, cpus_per_run: int) -> dict:
-    """Runs side by side on Ray each get `cpus_per_run` torch threads and (robosuite) env worker processes, where
-    -1 would mean one per core of the whole machine, unless the grid sets these keys."""
+    """Each run (side by side on Ray, or one after another with --local) gets `cpus_per_run` torch threads and
+    (robosuite) env worker processes, where -1 would mean one per core of the whole machine, unless the grid sets
+    these keys."""
     extra = {"train.threads": cpus_per_run}
     if get_task(task).env_workers:
         extra["train.env_workers"] = cpus_per_run
@@ -398,6 +399,8 @@ class BCResult:
     path: Path
     error: str | None = None
     summary: dict | None = None
+    interrupted: bool = False
+    """A signal stopped it (`error` says where): its runs wait for the next sweep, which rebuilds it."""
 
 
 @dataclass
@@ -429,6 +432,8 @@ def build_bc(task: str, cfg: RunConfig, path: Path) -> BCResult:
         path.mkdir(parents=True)
         demos = generate_demos(task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, path)
         return BCResult(task, path, summary=pretrain(cfg, path, demos, progress=False))
+    except Interrupted as err:
+        return BCResult(task, path, error=str(err), interrupted=True)
     except Exception as err:  # noqa: BLE001 - a failed BC start fails its runs, not the sweep
         return BCResult(task, path, error=failure(err, path))
 
@@ -461,6 +466,8 @@ def train(job: Job, bc_path: Path, preset: str, extra: dict, progress: bool) -> 
 def execute(job: Job, bc: BCResult, preset: str, extra: dict, progress: bool = False) -> Outcome:
     start = time.time()
     if bc.error is not None and job.action != "resume":  # a resumed run no longer needs its BC checkpoint
+        if bc.interrupted:
+            return Outcome(job, "interrupted", f"its BC start {bc.path} was stopped before it finished")
         return Outcome(job, "failed", f"its BC start {bc.path} failed")
     try:
         summary = train(job, bc.path, preset, extra, progress)
@@ -512,7 +519,7 @@ def outcome_line(outcome: Outcome) -> str:
 
 def bc_line(result: BCResult) -> str:
     if result.error is not None:
-        return f"{result.task} bc: failed ({result.error})"
+        return f"{result.task} bc: {'interrupted' if result.interrupted else 'failed'} ({result.error})"
     s = result.summary
     return f"{result.task} bc: finished (success {s['bc_success']:.3f} after {s['bc_steps']} BC steps) -> {result.path}"
 
@@ -555,23 +562,30 @@ def import_ray():
 NOT_RUN = ("skip", "held")
 
 
-def run_local(plan: Plan, grid: Grid, out: Path) -> list[Outcome]:
-    """One BC start and run after another in this process, each with its own progress bar."""
-    results = {}
+def run_local(plan: Plan, grid: Grid, out: Path, cpus_per_run: int = 1) -> list[Outcome]:
+    """One BC start and run after another in this process, each with its own progress bar and `cpus_per_run`
+    threads (and robosuite env workers). After a signal stops one, the rest wait for the next sweep."""
+    results, stopped = {}, False
     for start in plan.starts:
         results[start.task] = BCResult(start.task, start.path)
-        if start.action in ("build", "rebuild"):
+        if start.action in ("build", "rebuild") and not stopped:
             tqdm.write(f"{start.task} bc: building the clip-BC start -> {start.path}")
-            results[start.task] = build_bc(start.task, bc_config(grid, start.task, {}), start.path)
+            extra = execution_overrides(start.task, grid.overrides, cpus_per_run)
+            results[start.task] = build_bc(start.task, bc_config(grid, start.task, extra), start.path)
             tqdm.write(bc_line(results[start.task]))
+            stopped = results[start.task].interrupted
     outcomes = []
     for job in plan.jobs:
         if job.action in NOT_RUN:
             outcomes.append(not_run(job))
+        elif stopped:
+            outcomes.append(Outcome(job, "interrupted", "not started: the sweep was stopped by a signal"))
         else:
             tqdm.write(start_line(job))
-            outcomes.append(execute(job, results[job.spec.task], plan.preset, {}, progress=True))
+            extra = execution_overrides(job.spec.task, job.spec.overrides, cpus_per_run)
+            outcomes.append(execute(job, results[job.spec.task], plan.preset, extra, progress=True))
             record_outcome(out, outcomes[-1])
+            stopped = outcomes[-1].status == "interrupted"
         tqdm.write(outcome_line(outcomes[-1]))
     return outcomes
 
@@ -651,7 +665,8 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
     if dry_run:
         print("\n".join(plan_lines(plan)))
         return []
-    outcomes = run_local(plan, grid, out) if local else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run)
+    outcomes = (run_local(plan, grid, out, cpus_per_run) if local
+                else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run))
     print(summary_table(outcomes))
     counts = {status: sum(o.status == status for o in outcomes)
               for status in ("finished", "skipped", "failed", "interrupted")}

@@ -205,6 +205,24 @@ def test_a_bc_start_stopped_by_a_signal_is_rebuilt(tmp_path, monkeypatch, capsys
     assert "bc: rebuild" in capsys.readouterr().out
 
 
+def test_a_signal_during_the_bc_start_leaves_its_runs_for_the_next_sweep(tmp_path, monkeypatch, capsys):
+    from ogpo.train import pretrain as bc_module
+
+    (tmp_path / "grid.toml").write_text(GRID)
+    monkeypatch.setattr(bc_module, "StopSignals", SignalAfter30Steps)
+    main(sweep_args(tmp_path / "grid.toml", tmp_path / "out", "--local"))
+    out = capsys.readouterr().out
+    assert "toy-bimodal bc: interrupted (stopped by SIGTERM at BC step 30" in out
+    assert run_lines(out) == {run: ["interrupted"] for run in RUNS}  # none started, none held as failed
+    assert not (tmp_path / "out" / "sweep_state.json").exists()  # no run recorded as failed (or as anything)
+    bc = tmp_path / "out" / "toy-bimodal" / "bc"
+    assert json.loads((bc / "config.json").read_text())["train"]["threads"] == 1  # --cpus-per-run, also --local
+    monkeypatch.undo()
+    assert main(sweep_args(tmp_path / "grid.toml", tmp_path / "out", "--local", "--dry-run")) == 0
+    plan = capsys.readouterr().out
+    assert "bc: rebuild" in plan and "held" not in plan
+
+
 def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatch, capsys):
     from ogpo import sweep
 
