@@ -13,6 +13,8 @@ SWEEP_DIR); `--local` runs them one after another in this process.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import fcntl
 import json
 import os
 import re
@@ -647,6 +649,32 @@ def run_ray(plan: Plan, grid: Grid, cpus_per_run: int, address: str | None, out:
     return [outcomes[job.path] for job in plan.jobs]
 
 
+LOCK_FILE = ".sweep.lock"
+
+
+@contextlib.contextmanager
+def sweep_lock(out: Path):
+    """Hold SWEEP_DIR/.sweep.lock for the whole sweep (an flock, which the OS releases however the process ends): a
+    second sweep on the same directory would rebuild BC starts and write run directories under the first one."""
+    out.mkdir(parents=True, exist_ok=True)
+    handle = open(out / LOCK_FILE, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "pid unknown"
+        handle.close()
+        raise OGPOError(f"another `ogpo sweep` ({holder}) is running on {out}; wait for it to end, or stop it (SIGTERM "
+                        f"checkpoints its runs), then run this command again") from None
+    handle.truncate(0)
+    handle.write(f"pid {os.getpid()}")
+    handle.flush()
+    try:
+        yield
+    finally:
+        handle.close()  # releases the lock
+
+
 def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = None, cpus_per_run: int = 1,
               dry_run: bool = False, retry_failed: bool = False, gpus_per_run: float | None = None) -> list[Outcome]:
     """Validate the grid, then skip, resume or start each run; prints one line per run and a summary table."""
@@ -665,8 +693,9 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
     if dry_run:
         print("\n".join(plan_lines(plan)))
         return []
-    outcomes = (run_local(plan, grid, out, cpus_per_run) if local
-                else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run))
+    with sweep_lock(out):
+        outcomes = (run_local(plan, grid, out, cpus_per_run) if local
+                    else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run))
     print(summary_table(outcomes))
     counts = {status: sum(o.status == status for o in outcomes)
               for status in ("finished", "skipped", "failed", "interrupted")}

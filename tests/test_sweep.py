@@ -1,6 +1,7 @@
 """`ogpo sweep`: grid layout from one shared BC start, skip / resume / restart on a rerun, validation, the Ray path."""
 
 import json
+import os
 import re
 import shutil
 import sys
@@ -157,6 +158,18 @@ def test_a_resumed_run_takes_new_bookkeeping_overrides_and_learns_the_same(local
     assert json.loads((cut / "config.json").read_text())["train"]["checkpoint_every"] == 48
     assert json.loads((cut / "sweep.json").read_text())["overrides"]["train.checkpoint_every"] == 48
     assert rows(cut) == full_rows  # checkpointing more often changes nothing the run learns or logs
+
+
+def test_a_second_sweep_on_a_running_sweeps_directory_is_refused(local_sweep, tmp_path, capsys):
+    from ogpo.sweep import LOCK_FILE, sweep_lock
+
+    grid, _, _ = local_sweep
+    with sweep_lock(tmp_path / "out"):  # as a running sweep holds it
+        assert main(sweep_args(grid, tmp_path / "out", "--local")) == 2
+        assert f"another `ogpo sweep` (pid {os.getpid()}) is running on" in capsys.readouterr().err
+        assert main(sweep_args(grid, tmp_path / "out", "--local", "--dry-run")) == 0  # looking is allowed
+    assert not (tmp_path / "out" / "toy-bimodal").exists()  # nothing was built under the running sweep
+    assert (tmp_path / "out" / LOCK_FILE).exists()
 
 
 def test_unfinished_bc_start_is_rebuilt(tmp_path, capsys):
