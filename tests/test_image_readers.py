@@ -325,3 +325,21 @@ def test_image_demos_need_a_camera() -> None:
 
     with pytest.raises(OGPOError, match=r"needs at least one camera.*use expert_demos"):
         expert_image_demos("lift", 1, seed=0, cameras=())
+
+
+def test_read_demos_passes_the_requested_cameras_to_every_reader(tmp_path: Path) -> None:
+    from ogpo.data import read_demos
+
+    hdf5 = tmp_path / "image_v15.hdf5"
+    steps = write_public_robomimic_images(hdf5, {"demo_0": 3, "demo_1": 2}, {"agentview": 0})
+    np.testing.assert_array_equal(read_demos(hdf5, images=("agentview",)).images["agentview"], step_frames(steps))
+    assert read_demos(hdf5).images is None
+    store = tmp_path / "pusht.zarr"
+    write_public_pusht_images(store, [2, 3], step_frames(np.arange(5), size=96).astype(np.float32))
+    assert read_demos(store, images=("image",)).images["image"].shape == (5, 96, 96, 3)
+    with pytest.raises(OGPOError, match=r"one camera is `data/img`: ask for images=\('image',\)"):
+        read_demos(store, images=("agentview",))
+    npz = tmp_path / "demos.npz"
+    np.savez(npz, observations=np.zeros((3, 2)), actions=np.zeros((3, 1)), terminals=np.array([0, 0, 1]))
+    with pytest.raises(OGPOError, match="stores no camera frames"):
+        read_demos(npz, images=("agentview",))

@@ -72,16 +72,35 @@ def _detect(path: Path) -> str | None:
     return None
 
 
-def _read(path: Path, fmt: str, filter: str | None) -> DemoSet:
+def _image_arguments(path: Path, fmt: str, description: str, images: tuple[str, ...]) -> dict:
+    """The reader's own argument for the requested cameras: robomimic `cameras`, the zarr's single `image`, LeRobot
+    `image_keys`; formats without camera frames refuse."""
+    if not images:
+        return {}
+    if fmt == "robomimic":
+        return {"cameras": images}
+    if fmt == "lerobot":
+        return {"image_keys": images}
+    if fmt == "dp_zarr" and images == ("image",):
+        return {"images": True}
+    if fmt == "dp_zarr":
+        raise OGPOError(f"{path} is a {description}, whose one camera is `data/img`: ask for images=('image',)")
+    raise OGPOError(f"{path} is a {description}, which stores no camera frames; image observations need a robomimic "
+                    f"image hdf5, a diffusion_policy zarr with data/img or a LeRobot data set with image or video "
+                    f"features.")
+
+
+def _read(path: Path, fmt: str, filter: str | None, images: tuple[str, ...] = ()) -> DemoSet:
     module_name, function, description = READERS[fmt]
     if filter is not None and fmt != "robomimic":
         raise OGPOError(f"{path} is a {description}; filters (mask/<filter>) exist only in robomimic files, "
                         f"so drop the filter {filter!r}.")
+    options = _image_arguments(path, fmt, description, tuple(images))
     try:
         reader = getattr(importlib.import_module(f"ogpo.data.{module_name}"), function)
     except ModuleNotFoundError as exc:
         raise OGPOError(f"reading a {description} needs the `{exc.name}` package: `pip install {exc.name}`") from exc
-    return reader(path, filter=filter) if fmt == "robomimic" else reader(path)
+    return reader(path, filter=filter, **options) if fmt == "robomimic" else reader(path, **options)
 
 
 def _not_found(candidates: list[Path], task: Task | None) -> OGPOError:
@@ -96,11 +115,14 @@ def _not_found(candidates: list[Path], task: Task | None) -> OGPOError:
     return OGPOError(f"demonstrations not found: looked for {looked}. {hint}")
 
 
-def read_demos(path: Path | str, task: Task | None = None, filter: str | None = None) -> DemoSet:
+def read_demos(path: Path | str, task: Task | None = None, filter: str | None = None,
+               images: tuple[str, ...] = ()) -> DemoSet:
     """Read demonstrations from a file, data-set directory, or (with `task`) a root holding `task.datasets`.
 
-    `filter` selects a robomimic `mask/<filter>` split. With `task`, the episodes are mapped by `task.from_dataset`
-    (where it has one) and checked against the task's observation and action sizes.
+    `filter` selects a robomimic `mask/<filter>` split; `images` names cameras to load into `DemoSet.images`
+    (robomimic camera names, `("image",)` for diffusion_policy's zarr, LeRobot image or video feature keys). With
+    `task`, the episodes are mapped by `task.from_dataset` (where it has one) and checked against the task's
+    observation and action sizes.
     """
     path = Path(path)
     roots = [path / dataset for dataset in task.datasets] if task is not None else []
@@ -117,7 +139,7 @@ def read_demos(path: Path | str, task: Task | None = None, filter: str | None = 
         fmt = _detect(path)
         if fmt is None:
             raise OGPOError(f"{path} is a directory in no known demonstration layout; pass {SUPPORTED}.")
-    demos = _read(path, fmt, filter)
+    demos = _read(path, fmt, filter, images)
     if task is not None:
         if task.from_dataset is not None:
             demos = task.from_dataset(demos)
