@@ -2,6 +2,8 @@
 
     SWEEP_DIR/<task>/bc                    the task's clip-BC run, built first (or `--bc TASK=RUN_DIR`)
     SWEEP_DIR/<task>/<label>/seed<k>       one ordinary run directory per run, plus a sweep.json naming its cell
+    SWEEP_DIR/sweep_state.json             runs that ended (finished or failed, with the error)
+    SWEEP_DIR/.sweep.lock                  held by the sweep running on this directory
 
 A label is the method, or `method/variant` for a named override set of the grid file's `[variants]` table. As in
 the paper, every method and seed of a task fine-tunes from the same BC checkpoint. Running the same sweep again
@@ -693,6 +695,8 @@ def run_sweep(grid: Grid, out: Path, local: bool = False, address: str | None = 
     if dry_run:
         print("\n".join(plan_lines(plan)))
         return []
+    if not local:
+        import_ray()  # a missing Ray is reported before the sweep directory is created
     with sweep_lock(out):
         outcomes = (run_local(plan, grid, out, cpus_per_run) if local
                     else run_ray(plan, grid, cpus_per_run, address, out, gpus_per_run))

@@ -77,7 +77,8 @@ def test_local_grid_writes_one_run_dir_per_cell_from_one_shared_bc(local_sweep):
     _, out, text = local_sweep
     task = out / "toy-bimodal"
     assert {str(p.parent.relative_to(task)) for p in task.rglob("sweep.json")} == RUNS
-    assert sorted(p.name for p in out.iterdir()) == ["sweep_state.json", "toy-bimodal"] and text.count("bc: building") == 1
+    assert sorted(p.name for p in out.iterdir()) == [".sweep.lock", "sweep_state.json", "toy-bimodal"]
+    assert text.count("bc: building") == 1
     assert bc_finished(task / "bc") and (task / "bc" / "demos.npz").exists()
     record = json.loads((task / "ogpo+" / "bon" / "seed1" / "sweep.json").read_text())
     assert {k: record[k] for k in ("task", "method", "variant", "seed", "label")} == {
