@@ -297,6 +297,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+")
     p.add_argument("--algos", nargs="+")
     p.add_argument("--seeds", nargs="+", type=int, help="default 0")
+    p.add_argument("--variants", nargs="+", metavar="NAME",
+                   help="run only these of the grid's [variants] (`base`: the runs without one); default all")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override for every run (repeatable)")
     p.add_argument("--preset", choices=("cpu", "paper"), help="default cpu")
     p.add_argument("--bc", action="append", metavar="TASK=RUN_DIR", help="start TASK from this BC run (repeatable)")

@@ -52,6 +52,9 @@ NAME = re.compile(r"[A-Za-z0-9_.+-]+")
 # The grid
 
 
+BASE = "base"  # `--variants base`: the runs of the grid without a variant
+
+
 @dataclass(frozen=True)
 class Variant:
     name: str
@@ -71,6 +74,8 @@ class Grid:
     variants: list[Variant] = field(default_factory=list)
     bc: dict[str, Path] = field(default_factory=dict)
     """An existing BC run per task, used instead of building SWEEP_DIR/<task>/bc."""
+    only_variants: list[str] | None = None
+    """Run only these variants (`base`: the runs without a variant); None runs them all."""
 
 
 @dataclass
@@ -159,6 +164,7 @@ def grid_from_args(args: argparse.Namespace) -> Grid:
         overrides={**flatten(data.get("set", {})), **parse_assignments(args.set or [], "--set")},
         variants=[parse_variant(name, table) for name, table in data.get("variants", {}).items()],
         bc={task: Path(path) for task, path in bc.items()},
+        only_variants=list(args.variants) if args.variants else None,
     )
 
 
@@ -168,6 +174,8 @@ def expand(grid: Grid) -> list[RunSpec]:
     for task in dict.fromkeys(grid.tasks):
         for algo in dict.fromkeys(grid.algos):
             variants = [None, *(v for v in grid.variants if v.algos is None or algo in v.algos)]
+            if grid.only_variants is not None:
+                variants = [v for v in variants if (v.name if v else BASE) in grid.only_variants]
             for variant in variants:
                 for seed in dict.fromkeys(grid.seeds):
                     overrides = {**grid.overrides, **(variant.overrides if variant else {})}
@@ -368,7 +376,13 @@ def make_plan(grid: Grid, out: Path, retry_failed: bool = False) -> Plan:
         for key in overrides:
             if key in RESERVED:
                 raise OGPOError(f"{where} sets {key}; the grid sets it from `{RESERVED[key]}` instead")
+    unknown = sorted(set(grid.only_variants or ()) - {BASE, *(v.name for v in grid.variants)})
+    if unknown:
+        raise OGPOError(f"--variants names {', '.join(unknown)}, which the grid does not define; it has "
+                        f"{', '.join([BASE, *(v.name for v in grid.variants)])}")
     for variant in grid.variants:
+        if variant.name == BASE:
+            raise OGPOError(f"variant name {BASE!r} is reserved for the runs without a variant")
         if not NAME.fullmatch(variant.name):
             raise OGPOError(f"variant name {variant.name!r} may only hold letters, digits and _ . + -")
         unknown = [a for a in variant.algos or () if a not in ALGORITHMS]

@@ -108,6 +108,16 @@ def test_rerun_skips_every_finished_run(local_sweep, capsys):
     assert "was started with overrides" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("variants, runs", [
+    (["base"], {"ogpo+/seed0", "ogpo+/seed1", "calql/seed0", "calql/seed1"}),
+    (["bon"], {"ogpo+/bon/seed0", "ogpo+/bon/seed1"}),
+])
+def test_variants_picks_which_of_the_grid_runs(local_sweep, capsys, variants, runs):
+    grid, out, _ = local_sweep
+    assert main(sweep_args(grid, out, "--local", "--variants", *variants)) == 0
+    assert run_lines(capsys.readouterr().out) == {run: ["skipped"] for run in runs}
+
+
 def test_interrupted_run_resumes_and_dead_run_restarts(local_sweep, tmp_path, capsys):
     grid, finished, _ = local_sweep
     out = tmp_path / "out"
@@ -287,6 +297,9 @@ def test_a_failed_run_does_not_stop_the_others(local_sweep, tmp_path, monkeypatc
     (["--algos", "ogpo+"], 'tasks = ["toy-bimodal"]\n[variants.x]\n"actor.extraction" = "awr"',
      "toy-bimodal ogpo\\+/x seed0: actor.extraction: unknown value 'awr'"),
     ([], 'tasks = ["toy-bimodal"]\nalgos = ["ogpo+"]\nsteps = 3', "unknown key\\(s\\) steps"),
+    (["--variants", "y"], 'tasks = ["toy-bimodal"]\nalgos = ["ogpo+"]\n[variants.x]\n"actor.tau" = 0.1',
+     "--variants names y, which the grid does not define; it has base, x"),
+    ([], 'tasks = ["toy-bimodal"]\nalgos = ["ogpo+"]\n[variants.base]\n"actor.tau" = 0.1', "'base' is reserved"),
     ([], 'tasks = ["toy-bimodal"]\nalgos = ["ogpo+"]\n[variants.x]\nalgos = ["ogpo++"]', "unknown algorithm\\(s\\)"),
     (["--tasks", "toy-bimodal", "--algos", "ogpo+", "--bc", "toy-bimodal=missing"], "", "missing does not exist"),
     (["--tasks", "toy-bimodal", "--algos", "ogpo+", "--bc", "cube-single=x"], "", "not in the grid's tasks"),
