@@ -47,15 +47,22 @@ Every method
 preset, same random replay; Cal-QL on its own Monte-Carlo-return buffer), as medians, with each one's cost
 relative to OGPO+. One env step costs `train.utd` critic updates and `train.utd / actor_update_every` actor
 updates (the method's preset says which). DPPO learns from its own rollouts, not from replay: its cost per env
-step is measured by `benchmarks/loop_throughput.py`, which times the whole online loop for every method.
+step is measured by `benchmarks/env_speed.py`, which times the whole online loop for every method.
 
 Compiled networks
 -----------------
 `--sections compile` times the OGPO+ actor and critic updates with `train.compile` none (eager), inductor
-(torch.compile) and, on CUDA, cudagraphs (inductor's reduce-overhead mode), all in the same run, and prints the
-speed-up against eager. Compilation happens in the untimed warm-up calls.
+(the networks and each loss as one torch.compile graph) and, on CUDA, cudagraphs (inductor's reduce-overhead mode
+on the networks), all in the same run, and prints the speed-up against eager. Compilation happens in the untimed
+warm-up calls.
 
-Usage: python benchmarks/update_throughput.py [--presets cpu,paper] [--sections core,methods,compile]
+Learner cost per env step
+-------------------------
+`--sections step` times OGPO+'s critic update, actor update and acting call for each of STEP_VARIANTS (the
+earlier and the authors' recipe; fp32 and bf16; eager and compiled) in interleaved rounds, and combines them
+into the learner's cost per env step at the preset's UTD, envs and chunk length.
+
+Usage: python benchmarks/update_throughput.py [--presets cpu,paper] [--sections core,methods,compile,step]
        [--methods ogpo+,qc,...] [--repeats N] [--device cpu|cuda] [--threads T] [--verify-flops]
 """
 
@@ -489,10 +496,11 @@ def run_compile(preset: str, modes: list[str], device: torch.device, repeats: in
 
 
 # The recipe before ogpo matched the authors' code (one SDE sample per chunk, half success-buffer critic batches),
-# the authors' recipe, and the authors' recipe with bf16 hidden layers (`train.precision`).
+# the authors' recipe, and the authors' recipe with bf16 hidden layers (`train.precision`), eager and compiled.
 STEP_VARIANTS: dict[str, dict] = {
     "legacy recipe, fp32": {"actor.act_best_of_n": 1, "critic.success_batch": "half"},
     "authors' recipe, fp32": {},
+    "authors' recipe, fp32, inductor": {"train.compile": "inductor"},
     "authors' recipe, bf16": {"train.precision": "bf16"},
     "authors' recipe, bf16, inductor": {"train.precision": "bf16", "train.compile": "inductor"},
 }
@@ -500,22 +508,34 @@ STEP_VARIANTS: dict[str, dict] = {
 
 def run_env_step(preset: str, device: torch.device, repeats: int, warmup: int) -> list[dict]:
     """Learner cost per env step of OGPO+ at `preset`: train.utd critic and actor updates plus acting, where one
-    `act` call on train.num_envs observations serves num_envs * H env steps, for each of STEP_VARIANTS."""
-    print(f"\n=== learner cost per env step, preset {preset}, ogpo+: medians over {repeats} rounds after {warmup} ===")
+    `act` call on train.num_envs observations serves num_envs * H env steps, for each of STEP_VARIANTS.
+
+    Every round times each variant once, in turn, so a change of load on a shared machine reaches all variants
+    alike and their ratios stay comparable; compilation happens in the untimed warm-up rounds."""
+    print(f"\n=== learner cost per env step, preset {preset}, ogpo+: medians over {repeats} interleaved rounds after "
+          f"{max(warmup, 3)} ===")
+    built = {label: build(preset, "ogpo+", device, overrides=overrides) for label, overrides in STEP_VARIANTS.items()}
+    times = {label: {"critic": [], "actor": [], "act": []} for label in built}
+    for i in range(max(warmup, 3) + repeats):
+        for label, (algo, replay) in built.items():
+            obs = replay.sample_obs(algo.cfg.train.num_envs)
+            round_s = {"critic": time_once(lambda: algo.update_critic(replay), device),
+                       "actor": time_once(lambda: algo.update_actor(replay), device),
+                       "act": time_once(lambda: algo.act(obs, "sde"), device)}
+            if i >= max(warmup, 3):
+                for key, seconds in round_s.items():
+                    times[label][key].append(seconds)
     rows = []
-    for label, overrides in STEP_VARIANTS.items():
-        algo, replay = build(preset, "ogpo+", device, overrides=overrides)
-        ms = update_medians(algo, replay, device, repeats, max(warmup, 3))  # compilation happens in the warm-up
+    for label, (algo, _) in built.items():
+        ms = {key: statistics.median(v) * 1e3 for key, v in times[label].items()}
         t, horizon = algo.cfg.train, algo.policy.horizon
-        obs = replay.sample_obs(t.num_envs)
-        act_ms = median_time(lambda: algo.act(obs, "sde"), device, repeats, warmup) * 1e3
-        per_step = t.utd * (ms["critic"] + ms["actor"] / t.actor_update_every) + act_ms / (t.num_envs * horizon)
+        per_step = t.utd * (ms["critic"] + ms["actor"] / t.actor_update_every) + ms["act"] / (t.num_envs * horizon)
         rows.append({"variant": label, "critic_ms": round(ms["critic"], 3), "actor_ms": round(ms["actor"], 3),
-                     "act_ms": round(act_ms, 3), "ms_per_env_step": round(per_step, 3)})
+                     "act_ms": round(ms["act"], 3), "ms_per_env_step": round(per_step, 3)})
     base = rows[0]["ms_per_env_step"]
-    print(f"  {'variant':<24}{'critic ms':>11}{'actor ms':>10}{'act ms':>9}{'ms / env step':>15}{'vs legacy':>11}")
+    print(f"  {'variant':<34}{'critic ms':>11}{'actor ms':>10}{'act ms':>9}{'ms / env step':>15}{'vs legacy':>11}")
     for r in rows:
-        print(f"  {r['variant']:<24}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['act_ms']:>9.2f}"
+        print(f"  {r['variant']:<34}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['act_ms']:>9.2f}"
               f"{r['ms_per_env_step']:>15.2f}{base / r['ms_per_env_step']:>10.2f}x")
     return rows
 

@@ -205,7 +205,7 @@ class TrainConfig:
     wandb: str = ""
     """Also log to this Weights & Biases project (empty: off); offline without credentials (`wandb sync` later)."""
     compile: str = "none"
-    """Compile the policy and critic networks: none (eager), inductor (torch.compile), cudagraphs (also CUDA graphs; CUDA only)."""
+    """none (eager); inductor: torch.compile the networks and each update's losses as whole graphs; cudagraphs: the networks with CUDA graphs (CUDA only)."""
 
 
 # Settings of the methods OGPO is compared with (REFERENCE.md section 4 gives their public code's defaults).

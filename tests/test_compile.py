@@ -1,4 +1,4 @@
-"""`train.compile`: compiled networks give the eager updates and the eager checkpoint layout."""
+"""`train.compile`: compiled networks and losses give the eager updates and the eager checkpoint layout."""
 
 from __future__ import annotations
 
@@ -30,6 +30,9 @@ def test_inductor_updates_match_eager_and_keep_parameter_names():
     eager, eager_metrics = updated_algo("none")
     compiled, compiled_metrics = updated_algo("inductor")
     assert compiled.policy.velocity._compiled_call_impl is not None  # the network really runs compiled
+    for loss in ("td_loss", "extraction_loss"):  # and each loss as one whole graph, drawing eager's noise
+        assert hasattr(getattr(compiled, loss), "_torchdynamo_orig_callable"), loss
+        assert not hasattr(getattr(eager, loss), "_torchdynamo_orig_callable"), loss
     for name in ("policy", "critic", "policy_target", "critic_target"):
         a, b = eager.modules()[name].state_dict(), compiled.modules()[name].state_dict()
         assert a.keys() == b.keys(), name  # checkpoints load either way

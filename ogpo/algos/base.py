@@ -43,13 +43,18 @@ def warmup_cosine(step: int, warmup: int, decay: int, peak: float, end: float) -
 
 
 def compile_networks(algo: "Algorithm", how: str) -> None:
-    """Compile every policy and critic network of `algo` in place (`train.compile`).
+    """Compile `algo` in place (`train.compile`): every policy and critic network, and with inductor also each
+    loss of the update named in `algo.compiled_losses` as one whole graph.
 
-    `nn.Module.compile` keeps parameter names, so checkpoints, EMA updates and optimisers are unaffected. A call
-    site whose batch size changes (acting on however many envs finished their chunk) is recompiled with dynamic
-    shapes; past torch's recompile limit (EXPO's candidate shapes reach it) a site falls back to eager.
-    "cudagraphs" is inductor's reduce-overhead mode: it also captures CUDA graphs, which removes the per-kernel
-    launch cost that dominates these small MLPs on a GPU.
+    A whole loss graph (chain sampling, critic scoring, log-probs and the loss, and their backward) lets inductor
+    fuse the elementwise work between the matmuls (SiLU, LayerNorm, bf16 casts, the Gaussian log-prob), which
+    dominates the small cpu-preset networks; compiling the networks alone does not fuse across them.
+    `fallback_random` keeps eager's random-number streams inside the graphs, so a compiled run draws the same
+    noise as an eager one. `nn.Module.compile` keeps parameter names, so checkpoints, EMA updates and optimisers
+    are unaffected. A call site whose batch size changes (acting on however many envs finished their chunk) is
+    recompiled with dynamic shapes; past torch's recompile limit (EXPO's candidate shapes reach it) a site falls
+    back to eager. "cudagraphs" is inductor's reduce-overhead mode on the networks: it also captures CUDA graphs,
+    which removes the per-kernel launch cost that dominates these small MLPs on a GPU.
     """
     if how == "none":
         return
@@ -60,6 +65,12 @@ def compile_networks(algo: "Algorithm", how: str) -> None:
         for network in module.modules():
             if isinstance(network, (ConditionalMLP, CriticEnsemble)):
                 network.compile(mode=mode)
+    if how == "inductor":
+        import torch._inductor.config
+
+        torch._inductor.config.fallback_random = True
+        for name in algo.compiled_losses:
+            setattr(algo, name, torch.compile(getattr(algo, name)))
 
 
 def concat_batches(a: SequenceBatch, b: SequenceBatch) -> SequenceBatch:
@@ -82,6 +93,8 @@ class Algorithm:
     scores_action_chunks = True
     """The critic scores (state, action chunk) pairs (the Q-vs-Monte-Carlo diagnostic needs it; DSRL's noise critic
     scores noises)."""
+    compiled_losses: tuple[str, ...] = ("td_loss",)
+    """Methods returning a loss that `train.compile inductor` compiles as one graph each (`compile_networks`)."""
     acts_with_policy_target = True
     """`act` samples the EMA policy (best-of-N under the critic when `actor.act_best_of_n` > 1) and evaluation
     samples a GCP alone (`train.eval_policy`), so a checkpoint's policy network reproduces the evaluated policy.
@@ -188,14 +201,18 @@ class Algorithm:
         self.critic_updates += 1
         return metrics
 
-    def td_step(self, batch: SequenceBatch) -> dict[str, Tensor]:
-        """One TD gradient step of the critics on `batch`, then the target EMA."""
-        c = self.cfg.critic
+    def td_loss(self, batch: SequenceBatch) -> tuple[Tensor, Tensor, Tensor]:
+        """The critics' TD loss on `batch`, their values q [M, B] and the targets [B]."""
         with torch.no_grad():
             next_q, how = self.target_next_q(batch.next_obs)
             target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
         q = self.critic(batch.obs, batch.actions)  # [M, B]
-        loss = critic_loss(q, target)
+        return critic_loss(q, target), q, target
+
+    def td_step(self, batch: SequenceBatch) -> dict[str, Tensor]:
+        """One TD gradient step of the critics on `batch`, then the target EMA."""
+        c = self.cfg.critic
+        loss, q, target = self.td_loss(batch)
         check_finite("critic loss", loss)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()

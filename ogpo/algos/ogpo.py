@@ -53,6 +53,7 @@ def ppo_clip_loss(log_prob: Tensor, old_log_prob: Tensor, adv: Tensor, clip_eps:
 
 class OGPO(Algorithm):
     name = "ogpo"
+    compiled_losses = ("td_loss", "extraction_loss")
 
     def score_chains(self, obs: Tensor, actions: Tensor) -> Tensor:
         """Target-critic scores q [M, B, G] of final actions [B, G, D] for obs [B, O], in one ensemble call."""
