@@ -12,6 +12,9 @@ What is measured
   with gym-pusht's pygame drawing at 96x96; plain stepping of the same envs for comparison.
 * Encoder cost: `ImpalaEncoder` forward + backward on a batch of 256 frames, and DrQ's `random_shift`, as
   milliseconds (median of `--repeats`), the learner's extra cost per critic or actor batch.
+* Learner cost per env step: OGPO+'s critic update, actor update and acting call at the cpu preset on
+  lift-image (replay of random frames), combined at the preset's UTD, with the critics' own image encoder
+  (`critic.obs image`) and with the privileged full-state critic (`critic.obs full_state`).
 
 Usage: python benchmarks/image_observations.py [--steps 100] [--repeats 10] [--threads 1]
 """
@@ -136,6 +139,49 @@ def encoder_cost(repeats: int) -> None:
               f"| shift alone {median_ms(lambda: random_shift(frames), repeats):5.1f} ms")
 
 
+def image_replay(task, rows: int, steps: int, seed: int = 0) -> ReplayBuffer:
+    """Random transitions with random uint8 frames; episodes end w.p. 1/50 per step, half of them successful."""
+    gen = torch.Generator().manual_seed(seed)
+    replay = ReplayBuffer(rows, rows * steps, task.obs_dim, task.act_dim, frame_shape=task.frame_shape)
+    ids = torch.arange(rows)
+
+    def frames() -> torch.Tensor:
+        return torch.randint(0, 256, (rows, *task.frame_shape), generator=gen, dtype=torch.uint8)
+
+    for _ in range(steps):
+        terminated = torch.rand(rows, generator=gen) < 1 / 50
+        replay.add(ids, torch.randn(rows, task.obs_dim, generator=gen), torch.rand(rows, task.act_dim, generator=gen) * 2 - 1,
+                   -torch.ones(rows), terminated, torch.zeros_like(terminated), torch.randn(rows, task.obs_dim, generator=gen),
+                   terminated & (torch.rand(rows, generator=gen) < 0.5), frames(), frames())
+    return replay
+
+
+def learner_cost(repeats: int, task_name: str = "lift-image") -> None:
+    """OGPO+'s critic and actor updates and acting at the cpu preset on an image task, per env step, with the
+    critics' own encoder and with the privileged full-state critic."""
+    from ogpo.algos import make_algorithm
+    from ogpo.config import build_config
+    from ogpo.envs.registry import get_task
+    from ogpo.policies import task_policy
+
+    task = get_task(task_name)
+    print(f"learner cost per env step, ogpo+ at the cpu preset on {task_name} (frames {task.frame_shape}, median of "
+          f"{repeats})")
+    for critic_obs in ("image", "full_state"):
+        cfg = build_config("cpu", task=task_name, algo="ogpo+", overrides={"critic.obs": critic_obs})
+        torch.manual_seed(0)
+        algo = make_algorithm(task_policy(task, cfg.policy), cfg)
+        replay = image_replay(task, rows=8, steps=200)
+        obs, frames = replay.sample_states(cfg.train.num_envs)
+        critic = median_ms(lambda: algo.update_critic(replay), repeats)
+        actor = median_ms(lambda: algo.update_actor(replay), repeats)
+        act = median_ms(lambda: algo.act(obs, "sde", frames=frames), repeats)
+        t = cfg.train
+        per_step = t.utd * (critic + actor) + act / (t.num_envs * cfg.policy.horizon)
+        print(f"  critic.obs {critic_obs:<11} critic update {critic:8.1f} ms | actor update {actor:8.1f} ms | acting "
+              f"{act:6.1f} ms | {per_step:8.1f} ms per env step")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=100)
@@ -147,6 +193,7 @@ def main() -> None:
     print(f"torch {torch.__version__}, {args.threads} thread(s), load average {os.getloadavg()[0]:.1f}")
     replay_memory(args.capacity)
     encoder_cost(args.repeats)
+    learner_cost(max(3, args.repeats // 3))
     rendering_speed(args.steps)
 
 

@@ -57,6 +57,11 @@ def cmd_tasks(args) -> None:
         print(f"{'':<46}demos: {task.demo_source}")
         if task.datasets:
             print(f"{'':<46}data sets (under a root passed to --demos): {', '.join(task.datasets)}")
+        if task.frames is not None:
+            f = task.frames
+            seen = "all" if task.actor_state is None else f"{len(task.actor_state)} of the {task.obs_dim}"
+            print(f"{'':<46}frames: {' + '.join(f.cameras)} {f.size}x{f.size}" + (f", {f.stack} stacked" if f.stack > 1
+                  else "") + f"; the actor sees them and {seen} state entries (critic.obs full_state: all)")
         if args.show_defaults:
             for preset, values in task.defaults.items():
                 print(f"{'':<46}defaults ({preset}): {_settings(values)}")

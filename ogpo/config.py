@@ -50,6 +50,12 @@ class PolicyConfig:
     """Observation normalisation fit on the demos at BC time: none (raw, authors), std (mean/std) or minmax ([-1, 1])."""
     obs_clip: float = 0.0
     """Clip normalised observations to +-this (0: no clip), so states far off the demos stay bounded inputs."""
+    image_embed_dim: int = 64
+    """Image tasks: size of the IMPALA encoder's frame embedding the network conditions on, beside proprioception."""
+    image_shift: int = 4
+    """Image tasks: DrQ random-shift augmentation of the frames in every training batch, in pixels (0: none)."""
+    frame_stack: int = 1
+    """Image tasks: observe the frames of the last this many states, oldest first (1: the current frames only)."""
 
 
 @dataclass
@@ -78,6 +84,8 @@ class CriticConfig:
     """How the EMA actor samples next actions for TD targets: sde or ode."""
     success_batch: str = "extra"
     """With actor.critic_on_success: extra (a second full TD update on a success batch, authors) or half (half of each batch)."""
+    obs: str = "image"
+    """Image tasks: what the critics see: image (their own encoder on the frames + proprioception) or full_state (the privileged state)."""
 
 
 @dataclass
@@ -488,6 +496,7 @@ ALGO_PRESET_SCALES: dict[str, dict[str, dict[str, Any]]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
+    "critic.obs": ("image", "full_state"),
     "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
     "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16", "auto"),
     "actor.advantage": ("vanilla", "conservative"),

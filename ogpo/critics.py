@@ -38,11 +38,15 @@ class EnsembleLayerNorm(nn.Module):
 
 
 class CriticEnsemble(HiddenAutocast):
-    def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig):
+    """Q_m(s, a) for all M heads at once. An image task's critics see either their own `encoder`'s features of
+    (state, frames), computed once per state and shared by the heads, or the privileged full state (no encoder)."""
+
+    def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig, encoder: nn.Module | None = None):
         super().__init__()
         self.num_heads = cfg.num_critics
+        self.encoder = encoder
         layers: list[nn.Module] = []
-        in_dim = obs_dim + chunk_dim
+        in_dim = (obs_dim if encoder is None else encoder.out_dim) + chunk_dim
         for _ in range(cfg.num_layers):
             layers.append(EnsembleLinear(self.num_heads, in_dim, cfg.hidden_dim))
             if cfg.layer_norm:
@@ -52,9 +56,17 @@ class CriticEnsemble(HiddenAutocast):
         layers.append(EnsembleLinear(self.num_heads, in_dim, 1))
         self.net = nn.Sequential(*layers)
 
-    def forward(self, obs: Tensor, actions: Tensor) -> Tensor:
-        """obs [N, O], actions [N, D] -> Q [M, N]."""
-        x = torch.cat([obs, actions], dim=-1)
+    def condition(self, obs: Tensor, frames: Tensor | None = None) -> Tensor:
+        """What the heads see of a state: obs [N, O] itself, or the encoder's features [N, E] of obs and frames."""
+        return obs if self.encoder is None else self.encoder(obs, frames)
+
+    def forward(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
+        """obs [N, O], actions [N, D] (image critics: frames [N, V, Hi, Wi, 3]) -> Q [M, N]."""
+        return self.heads(self.condition(obs, frames), actions)
+
+    def heads(self, features: Tensor, actions: Tensor) -> Tensor:
+        """`condition`'s features [N, F], actions [N, D] -> Q [M, N]."""
+        x = torch.cat([features, actions], dim=-1)
         with self.hidden_precision(x.device):
             hidden = self.net[:-1](x.expand(self.num_heads, *x.shape))
         return self.net[-1](hidden.to(x.dtype)).squeeze(-1)
@@ -79,10 +91,14 @@ def random_head_min(q: Tensor, num_heads: int, generator: torch.Generator | None
     return q.gather(0, heads).min(0).values
 
 
-def score_candidates(critic: nn.Module, obs: Tensor, candidates: Tensor) -> Tensor:
-    """Per-head values q [M, B, N] of candidate chunks [B, N, D] for obs [B, O], in one ensemble call."""
+def score_candidates(critic: nn.Module, obs: Tensor, candidates: Tensor, frames: Tensor | None = None) -> Tensor:
+    """Per-head values q [M, B, N] of candidate chunks [B, N, D] for obs [B, O] (image critics: their frames), in
+    one ensemble call; each state is encoded once."""
     batch, num, dim = candidates.shape
-    q = critic(obs.repeat_interleave(num, 0), candidates.reshape(batch * num, dim))
+    if frames is None:  # any critic(obs, actions) module
+        q = critic(obs.repeat_interleave(num, 0), candidates.reshape(batch * num, dim))
+    else:
+        q = critic.heads(critic.condition(obs, frames).repeat_interleave(num, 0), candidates.reshape(batch * num, dim))
     return q.view(-1, batch, num)
 
 

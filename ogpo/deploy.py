@@ -26,7 +26,7 @@ from ogpo.algos import Algorithm, make_algorithm
 from ogpo.config import RunConfig
 from ogpo.envs.registry import task_from_metadata
 from ogpo.normalization import Normalizer
-from ogpo.policies import make_policy
+from ogpo.policies import task_policy
 from ogpo.train.checkpoint import load_checkpoint
 
 EXPORT_FORMAT, EXPORT_VERSION = "ogpo-policy", 1
@@ -45,25 +45,41 @@ class Policy:
         self.horizon, self.act_dim, self.obs_dim = cfg.policy.horizon, self.task.act_dim, self.task.obs_dim
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.algorithm = algo  # the fine-tuning method the policy acts through (None for a BC checkpoint)
+        # image tasks pass each observation's frames too (methods that read states only take none)
+        def frames_kw(frames):
+            return {} if frames is None else {"frames": frames}
+
         if algo is None:  # a BC checkpoint: the GCP itself, as clip-BC evaluated it
-            self._sampler = lambda obs: gcp.sample(obs, cfg.train.eval_mode, self.generator)
+            self._sampler = lambda obs, f: gcp.sample(obs, cfg.train.eval_mode, self.generator, **frames_kw(f))
         elif how == "acting":
-            self._sampler = lambda obs: algo.act(obs, "sde", self.generator)
+            self._sampler = lambda obs, f: algo.act(obs, "sde", self.generator, **frames_kw(f))
         else:
             evaluated = algo.evaluation_policy()
-            self._sampler = lambda obs: evaluated.sample(obs, cfg.train.eval_mode, self.generator)
+            self._sampler = lambda obs, f: evaluated.sample(obs, cfg.train.eval_mode, self.generator, **frames_kw(f))
         self._queue: np.ndarray | None = None  # [B, actions left, A]
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        """obs [O] or [B, O] in env units -> action chunk [H, A] or [B, H, A] in env units."""
+    def act(self, obs: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
+        """obs [O] or [B, O] in env units -> action chunk [H, A] or [B, H, A] in env units. Image tasks also take
+        the observation's uint8 frames [V, Hi, Wi, 3] or [B, V, Hi, Wi, 3] (`env.observation_frames()`)."""
         obs = np.asarray(obs, dtype=np.float32)
         single = obs.ndim == 1
         batch = obs[None] if single else obs
         if batch.ndim != 2 or batch.shape[1] != self.obs_dim:
             raise OGPOError(f"observations must be [{self.obs_dim}] or [B, {self.obs_dim}] for task "
                             f"{self.task.name}, got shape {obs.shape}")
-        chunks = self._sampler(self.normalizer.obs(batch, self.device))
+        shape = self.task.frame_shape
+        if (frames is None) != (shape is None):
+            raise OGPOError(f"task {self.task.name} observes " + (f"camera frames {list(shape)}: pass act(obs, frames)"
+                            if shape is not None else "no camera frames: call act(obs) without frames"))
+        if frames is not None:
+            frames = np.asarray(frames)
+            frames = frames[None] if single else frames
+            if frames.dtype != np.uint8 or frames.shape != (len(batch), *shape):
+                raise OGPOError(f"frames must be uint8 [{len(batch)}, {', '.join(map(str, shape))}] for task "
+                                f"{self.task.name}, got {frames.dtype} {frames.shape}")
+            frames = torch.as_tensor(frames, device=self.device)
+        chunks = self._sampler(self.normalizer.obs(batch, self.device), frames)
         actions = self.normalizer.actions_to_env(chunks).astype(np.float32)  # [B, H, A]
         return actions[0] if single else actions
 
@@ -71,13 +87,13 @@ class Policy:
         """Forget the rest of the current chunk (call at every episode start)."""
         self._queue = None
 
-    def step(self, obs: np.ndarray) -> np.ndarray:
+    def step(self, obs: np.ndarray, frames: np.ndarray | None = None) -> np.ndarray:
         """One env action per call: the next action of the current chunk, a new chunk once it is used up (chunks
-        run open-loop, as in training). obs [O] or [B, O] -> action [A] or [B, A]; all envs of a batch re-plan
-        together, so reset them together."""
+        run open-loop, as in training). obs [O] or [B, O] (image tasks: and their frames) -> action [A] or [B, A];
+        all envs of a batch re-plan together, so reset them together."""
         obs = np.asarray(obs, dtype=np.float32)
         if self._queue is None or self._queue.shape[1] == 0:
-            chunk = self.act(obs)
+            chunk = self.act(obs, frames)
             self._queue = chunk[None] if obs.ndim == 1 else chunk
         action, self._queue = self._queue[:, 0], self._queue[:, 1:]
         return action[0] if obs.ndim == 1 else action
@@ -88,7 +104,7 @@ def build_networks(cfg: RunConfig, task_meta: dict, kind: str | None,
     """Freshly initialised networks of a checkpoint or export: the GCP alone for a BC run, else every network of
     the method (the ModuleDict shares the algorithm's modules)."""
     task = task_from_metadata(task_meta)
-    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    policy = task_policy(task, cfg.policy).to(device)
     if kind == "bc":
         return nn.ModuleDict({"policy": policy}), None
     algo = make_algorithm(policy, cfg, device)

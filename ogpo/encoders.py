@@ -37,6 +37,11 @@ def random_shift(frames: Tensor, pad: int = 4, generator: torch.Generator | None
     return cropped.reshape(b, h, w, v, c).permute(0, 3, 1, 2, 4).to(frames.dtype)
 
 
+def augment_frames(frames: Tensor | None, shift: int) -> Tensor | None:
+    """A training batch's frames after `random_shift` by up to `shift` pixels (0: as they are; None stays None)."""
+    return frames if frames is None or shift <= 0 else random_shift(frames, shift)
+
+
 class _ResidualBlock(nn.Module):
     def __init__(self, channels: int):
         super().__init__()
@@ -68,3 +73,25 @@ class ImpalaEncoder(nn.Module):
     def forward(self, frames: Tensor) -> Tensor:
         features = F.relu(self.stages(frames_to_channels(frames))).flatten(1)
         return torch.tanh(self.norm(self.project(features)))
+
+
+class ObservationEncoder(nn.Module):
+    """What a visuomotor network conditions on: (state [B, O], frames [B, V, Hi, Wi, 3] uint8) -> features
+    [B, embed_dim + len(state_index)], the frames' ImpalaEncoder embedding beside the state entries `state_index`
+    (proprioception). The other state entries never reach the network."""
+
+    def __init__(self, frame_shape: tuple[int, int, int, int], state_index: tuple[int, ...], embed_dim: int):
+        super().__init__()
+        self.image = ImpalaEncoder(tuple(frame_shape), embed_dim=embed_dim)
+        self.register_buffer("state_index", torch.as_tensor(state_index, dtype=torch.long), persistent=False)
+        self.frame_shape, self.embed_dim = tuple(frame_shape), embed_dim
+        self.out_dim = embed_dim + len(state_index)
+
+    def fresh_copy(self) -> "ObservationEncoder":
+        """An encoder of the same layout with its own new weights (a critic's, beside the actor's)."""
+        return ObservationEncoder(self.frame_shape, tuple(self.state_index.tolist()), self.embed_dim)
+
+    def forward(self, state: Tensor, frames: Tensor | None) -> Tensor:
+        if frames is None:
+            raise ValueError("this network observes camera frames: pass frames [B, V, H, W, 3] (uint8) with the state")
+        return torch.cat([self.image(frames), state[:, self.state_index]], dim=-1)

@@ -24,7 +24,8 @@ def task_metadata(task: Task) -> dict:
     """What a checkpoint records about its environment so loading can rebuild and check it."""
     return {"name": task.name, "suite": task.suite, "obs_dim": task.obs_dim, "act_dim": task.act_dim,
             "max_episode_steps": task.max_episode_steps, "reward": task.reward,
-            "action_low": task.action_low, "action_high": task.action_high, "env_meta": task.env_meta}
+            "action_low": task.action_low, "action_high": task.action_high, "env_meta": task.env_meta,
+            **({"frames": list(task.frame_shape), "frame_stack": task.frames.stack} if task.frames else {})}
 
 
 def rng_state() -> tuple[dict, dict]:

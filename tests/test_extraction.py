@@ -100,7 +100,7 @@ def test_awr_variant_option_changes_the_loss():
 def test_awr_positive_only_sends_no_gradient_from_non_positive_advantages(monkeypatch):
     """With every advantage <= 0 (a group of identical scores) positive-only AWR clones nothing."""
     algo = tiny_algo("awr", **{"awr.variant": "positive"})
-    monkeypatch.setattr(algo, "score_chains", lambda obs, actions: torch.zeros(3, *actions.shape[:2]))
+    monkeypatch.setattr(algo, "score_chains", lambda obs, actions, frames=None: torch.zeros(3, *actions.shape[:2]))
     loss, stats = algo.extraction_loss(torch.randn(8, 1))
     assert loss.item() == 0.0 and stats["awr/weight_zero"].item() == 1.0
     loss.backward()

@@ -159,9 +159,9 @@ def test_actor_loss_sends_no_gradient_to_critic_or_chain():
         captured["chain"] = sample_chain(*args, **kwargs)
         return captured["chain"]
 
-    def recording_chain_log_prob(obs, latents):
+    def recording_chain_log_prob(obs, latents, frames=None):
         captured["latents"] = latents
-        return chain_log_prob(obs, latents)
+        return chain_log_prob(obs, latents, frames)
 
     algo.policy_target.sample_chain = recording_sample_chain
     algo.policy.chain_log_prob = recording_chain_log_prob
@@ -347,7 +347,7 @@ def test_best_of_n_clones_each_states_top_scored_chain(monkeypatch):
 
     monkeypatch.setattr(type(algo.policy_target), "sample_chain", capture_chain)
     cloned = {}
-    monkeypatch.setattr(algo.policy, "bc_loss", lambda o, a: cloned.setdefault("actions", a).sum() * 0)
+    monkeypatch.setattr(algo.policy, "bc_loss", lambda o, a, frames=None: cloned.setdefault("actions", a).sum() * 0)
     algo.extraction_loss(obs)
     actions = captured["chain"].actions  # [B, G, D]
     scores = algo.score_chains(obs, actions).mean(0)  # [B, G], mean aggregation

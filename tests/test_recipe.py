@@ -249,7 +249,7 @@ def test_value_probe_pairs_each_decision_with_its_monte_carlo_return():
     policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
     norm = Normalizer(np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32), -np.ones(2, np.float32),
                       np.ones(2, np.float32))
-    probe = ValueProbe(lambda obs, chunks: torch.full((len(obs),), -3.0), gamma=0.9, success_bonus=5.0)
+    probe = ValueProbe(lambda obs, chunks, frames: torch.full((len(obs),), -3.0), gamma=0.9, success_bonus=5.0)
     result = evaluate(task, policy, norm, 6, 3, seed=0, probe=probe)
     assert result["eval/success_rate"] == 0 and result["eval/length"] == task.max_episode_steps
     horizon, steps = policy.horizon, task.max_episode_steps

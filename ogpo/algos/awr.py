@@ -96,6 +96,7 @@ class AWR(OGPO):
     """OGPO(+) whose actor step is advantage-weighted flow matching on its own sampled actions."""
 
     name = "awr"
+    observes_frames = False
 
     def __init__(self, policy, cfg, device="cpu"):
         require_flow(policy, self.name)

@@ -14,6 +14,7 @@ from ogpo import OGPOError
 from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
 from ogpo.critics import CriticEnsemble, critic_loss, ema_update, pick, random_head_min, score_candidates, td_target
+from ogpo.encoders import augment_frames
 from ogpo.policies import GenerativePolicy
 from ogpo.policies.base import ConditionalMLP
 
@@ -93,6 +94,8 @@ class Algorithm:
     scores_action_chunks = True
     """The critic scores (state, action chunk) pairs (the Q-vs-Monte-Carlo diagnostic needs it; DSRL's noise critic
     scores noises)."""
+    observes_frames = False
+    """The method learns from image tasks' frames (OGPO and its variants); the others read state vectors only."""
     compiled_losses: tuple[str, ...] = ("td_loss",)
     """Methods returning a loss that `train.compile inductor` compiles as one graph each (`compile_networks`)."""
     acts_with_policy_target = True
@@ -102,9 +105,14 @@ class Algorithm:
 
     def __init__(self, policy: GenerativePolicy, cfg: RunConfig, device: torch.device | str = "cpu"):
         self.cfg, self.device = cfg, torch.device(device)
+        if policy.encoder is not None and not self.observes_frames:
+            raise OGPOError(f"{type(self).__name__} learns from state vectors only, and this task observes camera "
+                            "frames; fine-tune image tasks with ogpo, ogpo+ or ogpo+ca")
         self.policy = policy.to(self.device)
         self.policy_target = copy.deepcopy(self.policy).requires_grad_(False)
-        self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic).to(self.device)
+        # An image task's critics get their own encoder, or read the privileged full state (critic.obs full_state).
+        critic_encoder = policy.encoder.fresh_copy() if policy.encoder is not None and cfg.critic.obs == "image" else None
+        self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic, critic_encoder).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         # Fused AdamW updates all tensors in one kernel (2-3x faster than the per-parameter loop on CPU too).
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay,
@@ -114,15 +122,17 @@ class Algorithm:
         self.actor_updates = 0
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
         """Normalised obs [n, O] -> normalised action chunks [n, D] from the EMA (old) policy: the best of
         `actor.act_best_of_n` samples under the target critic, each ranked by the min over `actor.act_heads`
         randomly drawn heads (the authors' best_of_n with subsample_bon), in one batched chain and critic call."""
         a = self.cfg.actor
         if a.act_best_of_n <= 1:
-            return self.policy_target.sample(obs, mode, generator)
-        candidates = self.policy_target.sample_chain(obs, a.act_best_of_n, mode, generator, with_log_prob=False).actions
-        q = random_head_min(score_candidates(self.critic_target, obs, candidates), a.act_heads, generator)  # [n, N]
+            return self.policy_target.sample(obs, mode, generator, frames=frames)
+        candidates = self.policy_target.sample_chain(obs, a.act_best_of_n, mode, generator, with_log_prob=False,
+                                                     frames=frames).actions
+        q = random_head_min(score_candidates(self.critic_target, obs, candidates, frames), a.act_heads, generator)
         return pick(candidates, q.argmax(-1))
 
     def evaluation_policy(self) -> GenerativePolicy | "Algorithm":
@@ -136,18 +146,24 @@ class Algorithm:
         """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
         learn from the replay buffer instead and ignore it. On-policy methods (DPPO) keep their rollouts here."""
 
-    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
-        return self.act(obs, mode, generator)
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
+        # methods that read states only override `act` without frames
+        return self.act(obs, mode, generator) if frames is None else self.act(obs, mode, generator, frames)
 
     @property
     def horizon(self) -> int:
         return self.policy.horizon
 
-    def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
+    def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         """Target-critic values [M', B] of the next action chunk and how to combine the heads (no autograd)."""
         c = self.cfg.critic
-        next_actions = self.policy_target.sample(next_obs, c.target_sample_mode)
-        return self.critic_target(next_obs, next_actions), c.target_aggregation
+        next_actions = self.policy_target.sample(next_obs, c.target_sample_mode, frames=next_frames)
+        return self.critic_target(next_obs, next_actions, next_frames), c.target_aggregation
+
+    def augment(self, frames: Tensor | None) -> Tensor | None:
+        """DrQ's random shift of a training batch's frames (`policy.image_shift` pixels); None stays None."""
+        return augment_frames(frames, self.cfg.policy.image_shift)
 
     offline_critic_pretraining = False
     """`finetune` first trains the critic on the demonstrations (train/critic_pretrain.py) for
@@ -204,9 +220,10 @@ class Algorithm:
     def td_loss(self, batch: SequenceBatch) -> tuple[Tensor, Tensor, Tensor]:
         """The critics' TD loss on `batch`, their values q [M, B] and the targets [B]."""
         with torch.no_grad():
-            next_q, how = self.target_next_q(batch.next_obs)
+            next_q, how = (self.target_next_q(batch.next_obs) if batch.next_images is None else
+                           self.target_next_q(batch.next_obs, self.augment(batch.next_images)))
             target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
-        q = self.critic(batch.obs, batch.actions)  # [M, B]
+        q = self.critic(batch.obs, batch.actions, self.augment(batch.images))  # [M, B]
         return critic_loss(q, target), q, target
 
     def td_step(self, batch: SequenceBatch) -> dict[str, Tensor]:

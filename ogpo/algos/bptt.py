@@ -53,6 +53,7 @@ class BPTT(OGPO):
     """OGPO(+) whose actor step is the pathwise gradient of the critic through the denoising chain."""
 
     name = "bptt"
+    observes_frames = False
 
     def extraction_loss(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         b = self.cfg.bptt

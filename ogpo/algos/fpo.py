@@ -61,6 +61,7 @@ class FPO(OGPO):
     """OGPO(+) whose actor step is PPO on FPO's CFM-loss ratio instead of the denoising-chain ratio."""
 
     name = "fpo"
+    observes_frames = False
 
     def __init__(self, policy, cfg, device="cpu"):
         require_flow(policy, self.name)

@@ -14,7 +14,7 @@ from torch import Tensor
 
 from ogpo.algos.base import Algorithm
 from ogpo.buffers import ReplayBuffer
-from ogpo.critics import aggregate
+from ogpo.critics import aggregate, score_candidates
 
 
 def conservative_advantage(per_head: Tensor) -> Tensor:
@@ -53,26 +53,25 @@ def ppo_clip_loss(log_prob: Tensor, old_log_prob: Tensor, adv: Tensor, clip_eps:
 
 class OGPO(Algorithm):
     name = "ogpo"
+    observes_frames = True
     compiled_losses = ("td_loss", "extraction_loss")
 
-    def score_chains(self, obs: Tensor, actions: Tensor) -> Tensor:
+    def score_chains(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
         """Target-critic scores q [M, B, G] of final actions [B, G, D] for obs [B, O], in one ensemble call."""
-        batch, group, dim = actions.shape
         with torch.no_grad():
-            q = self.critic_target(obs.repeat_interleave(group, 0), actions.reshape(batch * group, dim))
-        return q.view(-1, batch, group)
+            return score_candidates(self.critic_target, obs, actions, frames)
 
-    def extraction_loss(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def extraction_loss(self, obs: Tensor, frames: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
         a, c = self.cfg.actor, self.cfg.critic
-        chain = self.policy_target.sample_chain(obs, a.group_size, "sde")
-        q = self.score_chains(obs, chain.actions)  # [M, B, G]
+        chain = self.policy_target.sample_chain(obs, a.group_size, "sde", frames=frames)
+        q = self.score_chains(obs, chain.actions, frames)  # [M, B, G]
         adv = group_advantages(q, a.advantage, c.target_aggregation, a.drop_negative, a.group_std_norm)
         stats = {"actor/adv_abs": adv.abs().mean(), "actor/adv_nonzero": (adv != 0).float().mean(),
                  "actor/q_group_std": aggregate(q, c.target_aggregation).std(-1).mean()}
         if a.extraction == "best_of_n":
             best = aggregate(q, c.target_aggregation).argmax(-1)  # [B]
-            return self.policy.bc_loss(obs, chain.actions[torch.arange(len(obs)), best]), stats
-        log_prob = self.policy.chain_log_prob(obs, chain.latents)
+            return self.policy.bc_loss(obs, chain.actions[torch.arange(len(obs)), best], frames), stats
+        log_prob = self.policy.chain_log_prob(obs, chain.latents, frames)
         loss, ratio, clipped = ppo_clip_loss(log_prob, chain.log_prob, adv, a.clip_eps)
         stats.update({"actor/ratio_dev": (ratio.detach() - 1).abs().mean(), "actor/clip_frac": clipped})
         return loss, stats
@@ -82,12 +81,12 @@ class OGPO(Algorithm):
         a = self.cfg.actor
         batch = replay.sample(a.bc_batch_size, self.policy.horizon, self.cfg.critic.discount,
                               successful_only=self.success_ready(replay))
-        return self.policy.bc_loss(batch.obs, batch.actions)
+        return self.policy.bc_loss(batch.obs, batch.actions, self.augment(batch.images))
 
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
         a = self.cfg.actor
-        obs = replay.sample_obs(a.num_states)
-        loss, stats = self.extraction_loss(obs)
+        obs, frames = replay.sample_states(a.num_states)
+        loss, stats = self.extraction_loss(obs) if frames is None else self.extraction_loss(obs, self.augment(frames))
         stats["actor/extraction_loss"] = loss.detach()
         if a.bc_weight > 0:
             bc = self.success_bc_loss(replay)

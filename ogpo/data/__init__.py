@@ -122,9 +122,11 @@ def read_demos(path: Path | str, task: Task | None = None, filter: str | None = 
     `filter` selects a robomimic `mask/<filter>` split; `images` names cameras to load into `DemoSet.images`
     (robomimic camera names, `("image",)` for diffusion_policy's zarr, LeRobot image or video feature keys). With
     `task`, the episodes are mapped by `task.from_dataset` (where it has one) and checked against the task's
-    observation and action sizes.
+    observation and action sizes, and an image task's cameras are loaded unless `images` names others.
     """
     path = Path(path)
+    if not images and task is not None and task.frames is not None:
+        images = task.frames.cameras
     roots = [path / dataset for dataset in task.datasets] if task is not None else []
     if not path.exists():
         raise _not_found([path, *roots], task)

@@ -41,7 +41,8 @@ import numpy as np
 from ogpo import OGPOError
 from ogpo.data.demoset import DemoSet
 from ogpo.envs.experts import rollout_demos
-from ogpo.envs.registry import RENDER_SIZE, Task, register, with_ogpo_recipe
+from ogpo.envs.frames import image_env
+from ogpo.envs.registry import RENDER_SIZE, FrameSpec, Task, register, with_ogpo_recipe
 
 OBS_DIM, ACT_DIM, MAX_EPISODE_STEPS = 5, 2, 300
 ARENA = 512.0
@@ -80,11 +81,11 @@ def _import_gym_pusht() -> None:
     import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 
 
-def _make_env(render: bool = False) -> gymnasium.Env:
+def _make_env(render: bool = False, render_size: int = RENDER_SIZE) -> gymnasium.Env:
     _import_gym_pusht()
 
     # The passive checker only re-reports the float64 observation space, which the wrapper replaces.
-    size = {"visualization_width": RENDER_SIZE, "visualization_height": RENDER_SIZE} if render else {}
+    size = {"visualization_width": render_size, "visualization_height": render_size} if render else {}
     env = gymnasium.make(
         "gym_pusht/PushT-v0", obs_type="state", max_episode_steps=MAX_EPISODE_STEPS, disable_env_checker=True, **size,
     )
@@ -470,4 +471,47 @@ register(replace(
     # no critic on it. Its wrapper scales observations by the fixed 2x/512 - 1; min-max over the demos is the near match.
     defaults={"paper": _KEYPOINT_RECIPE, "cpu": {**_KEYPOINT_RECIPE, **_KEYPOINT_CPU_BC}},
     algo_defaults=with_ogpo_recipe({}, {"actor.bc_weight": 0.1, "actor.critic_on_success": False}),
+))
+
+
+# --- Push-T from pixels (`pusht-image`) --------------------------------------------------------------------------
+
+IMAGE_SIZE = 96
+"""diffusion_policy's image Push-T: 96x96 RGB frames (`data/img`) beside the agent's position."""
+
+
+def _make_image_env() -> gymnasium.Env:
+    return image_env(_make_env(render=True, render_size=IMAGE_SIZE), lambda env: env.render()[None])
+
+
+def scripted_image_demos(num_episodes: int, seed: int, noise_std: float = DEFAULT_NOISE_STD) -> DemoSet:
+    """`scripted_demos`'s episodes with each step's 96x96 frame as `images["image"]` (gym-pusht's own drawing, as
+    diffusion_policy's image zarr stores it), successful episodes only (the zarr layout has no success flags)."""
+    env = _make_env(render=True, render_size=IMAGE_SIZE)
+    planner, frames = _PushPlanner(env), []
+
+    def act(obs, info) -> np.ndarray:
+        frames.append(env.render())
+        return planner.act()
+
+    demos = rollout_demos(
+        env, lambda obs, info, seed: planner.reset(), act, num_episodes, seed, noise_std, MAX_EPISODE_STEPS,
+        (0.0, ARENA), f"pusht scripted push planner with 96x96 frames ({num_episodes} episodes, seed {seed})",
+    )
+    demos = replace(demos, images={"image": np.stack(frames)})
+    return demos.select_episodes(demos.success)
+
+
+register(replace(
+    _STATE_TASK,
+    name="pusht-image",
+    make_env=_make_image_env,
+    make_render_env=_make_image_env,  # its videos are the 96x96 observations
+    frames=FrameSpec(("image",), IMAGE_SIZE),
+    actor_state=(0, 1),  # the agent's position; the block's pose is privileged (critic.obs full_state)
+    expert=scripted_image_demos,
+    demo_file="demos.zarr",
+    demo_source="diffusion_policy pusht_cchi_v7_replay.zarr with `data/img` (human teleoperation); locally the "
+                "scripted push planner with gym-pusht's 96x96 frames",
+    datasets=("pusht/pusht_cchi_v7_replay.zarr",),
 ))

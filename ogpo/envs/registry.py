@@ -22,6 +22,20 @@ from ogpo.data.demoset import DemoSet
 
 
 @dataclass(frozen=True)
+class FrameSpec:
+    """The camera frames an image task observes: each of `cameras` at `size` x `size` RGB, the last `stack` states'
+    frames of each (oldest first), as V = len(cameras) * stack uint8 views [V, size, size, 3]."""
+
+    cameras: tuple[str, ...]
+    size: int
+    stack: int = 1
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        return (len(self.cameras) * self.stack, self.size, self.size, 3)
+
+
+@dataclass(frozen=True)
 class Task:
     name: str
     """Registry name, e.g. `cube-single`."""
@@ -62,11 +76,34 @@ class Task:
     env_meta: dict | None = None
     """The data file's environment metadata this task was rebuilt from (None: the registered defaults)."""
 
+    frames: "FrameSpec | None" = None
+    """Image tasks: the camera frames observed with every step, which its envs return from `observation_frames()`;
+    None: the state vector is the observation."""
+    actor_state: tuple[int, ...] | None = None
+    """Image tasks: the state entries the actor sees beside its frames (proprioception); the others (object poses)
+    are privileged, read only by a critic with `critic.obs full_state`. None: the actor sees the whole state."""
+
     def in_env(self, env_meta: dict | None) -> "Task":
         """This task in the environment a data file was recorded in (itself without metadata or a hook)."""
         if not env_meta or self.with_env_meta is None:
             return self
         return replace(self.with_env_meta(self, env_meta), env_meta=env_meta)
+    def with_frame_stack(self, stack: int) -> "Task":
+        """This image task observing the frames of its last `stack` states (`policy.frame_stack`)."""
+        if self.frames is None:
+            if stack > 1:
+                raise OGPOError(f"policy.frame_stack is {stack}, but task {self.name!r} observes no camera frames; "
+                                "frame stacking is for image tasks (e.g. lift-image, pusht-image)")
+            return self
+        if stack < 1:
+            raise OGPOError(f"policy.frame_stack must be at least 1, got {stack}")
+        return replace(self, frames=replace(self.frames, stack=stack))
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int, int] | None:
+        """[V, H, W, 3] of the uint8 frames observed with each state (image tasks), else None."""
+        return None if self.frames is None else self.frames.shape
+
     defaults: dict = field(default_factory=dict)
     """Per-task overrides of the run config, applied on top of the chosen preset."""
     algo_defaults: dict = field(default_factory=dict)
@@ -209,7 +246,7 @@ def _task_from_spec(spec: str) -> Task:
 
 def task_from_metadata(meta: dict) -> Task:
     """The task a checkpoint's `task` metadata describes, in the environment it recorded."""
-    return get_task(meta["name"]).in_env(meta.get("env_meta"))
+    return get_task(meta["name"]).in_env(meta.get("env_meta")).with_frame_stack(meta.get("frame_stack", 1))
 
 
 def all_tasks() -> list[Task]:

@@ -29,7 +29,8 @@ import gymnasium
 import numpy as np
 
 from ogpo import OGPOError
-from ogpo.envs.registry import RENDER_SIZE, Task, both_presets, register, with_ogpo_recipe
+from ogpo.envs.frames import image_env
+from ogpo.envs.registry import RENDER_SIZE, FrameSpec, Task, both_presets, get_task, register, with_ogpo_recipe
 
 # The controller of robomimic's data sets, in robosuite 1.4's per-arm format (as their `env_args` store it).
 ROBOMIMIC_OSC_POSE = {
@@ -285,4 +286,52 @@ for _name, _spec in _TASKS.items():
         algo_defaults=_ALGO_DEFAULTS[_name],
         defaults={"paper": {**_SUCCESS_BONUS, **_TASK_DEFAULTS[_name].get("paper", {})},
                   "cpu": {**_CPU_BC_CHECKS, **_SUCCESS_BONUS, **_TASK_DEFAULTS[_name].get("cpu", {})}},
+    ))
+
+
+# --- Image tasks (the authors' RobomimicImageWrapper): camera frames + proprioception for the actor -------------
+# Cameras and sizes of the authors' image scripts: agentview 96x96; tool_hang sideview 240x240; transport both
+# shoulder cameras. The state vector stays the full low-dim observation, which only a critic.obs full_state critic
+# reads; the actor sees the frames and the robots' proprioception (eef position, quaternion, gripper).
+_IMAGE_FRAMES = {"lift": FrameSpec(("agentview",), 96), "can": FrameSpec(("agentview",), 96),
+                 "square": FrameSpec(("agentview",), 96), "tool_hang": FrameSpec(("sideview",), 240),
+                 "transport": FrameSpec(("shouldercamera0", "shouldercamera1"), 96)}
+
+
+def _camera_frames(frames: FrameSpec, env: RobomimicEnv) -> np.ndarray:
+    return np.stack([env.camera_image(camera, frames.size) for camera in frames.cameras])
+
+
+def _make_image_env(env_args: dict, spec: _Spec, frames: FrameSpec) -> gymnasium.Env:
+    return image_env(RobomimicEnv(env_args, spec, render=True), functools.partial(_camera_frames, frames))
+
+
+def _image_task_from_env_meta(task: Task, env_args: dict) -> Task:
+    base = _task_from_env_meta(get_task(task.name.removesuffix("-image")), env_args)
+    spec = _TASKS[base.name]
+    make_env = functools.partial(_make_image_env, env_args, spec, task.frames)
+    return replace(task, make_env=make_env, make_render_env=make_env)
+
+
+def _scripted_image_demos(name: str, frames: FrameSpec, num_episodes: int, seed: int):
+    from ogpo.envs.robosuite_experts import expert_image_demos
+
+    return expert_image_demos(name, num_episodes, seed, cameras=frames.cameras, size=frames.size)
+
+
+for _name, _frames in _IMAGE_FRAMES.items():
+    _state_task, _spec = get_task(_name), _TASKS[_name]
+    register(replace(
+        _state_task,
+        name=f"{_name}-image",
+        make_env=functools.partial(_make_image_env, default_env_args(_name), _spec, _frames),
+        make_render_env=functools.partial(_make_image_env, default_env_args(_name), _spec, _frames),  # videos too
+        frames=_frames,
+        actor_state=tuple(range(sum(dim for _, dim in obs_keys(_spec.num_robots)))),
+        expert=functools.partial(_scripted_image_demos, _name, _frames) if _state_task.expert is not None else None,
+        with_env_meta=_image_task_from_env_meta,
+        datasets=tuple(_spec.dataset.replace("low_dim", "image").replace("_v15", version)
+                       for version in ("_v15", "_v141", "")),
+        demo_source=f"robomimic image hdf5 (`{_spec.dataset.replace('low_dim', 'image')}`, obs/<camera>_image)"
+                    + (", or the local scripted expert with rendered frames" if _state_task.expert is not None else ""),
     ))

@@ -13,11 +13,15 @@ success, termination at success, 100 steps. The scripted expert follows waypoint
 
 from __future__ import annotations
 
+import functools
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import RENDER_SIZE, Task, episode_seed, register
+from ogpo.envs.frames import image_env
+from ogpo.envs.registry import RENDER_SIZE, FrameSpec, Task, episode_seed, get_task, register
 
 MODES = np.array([[-0.6, 0.0], [0.6, 0.0]])
 MODE_WIDTH, CORRIDOR_VALUE, CORRIDOR_WIDTH = 0.15, 0.7, 0.1
@@ -72,13 +76,18 @@ class PointMazeEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"]}
 
     def render(self) -> np.ndarray:
-        """Top view [RENDER_SIZE, RENDER_SIZE, 3] uint8: the wall (grey), the goal disc (green), the point (blue)."""
-        pixels = (np.arange(RENDER_SIZE) + 0.5) / RENDER_SIZE * 2 - 1
+        return self.draw(RENDER_SIZE)
+
+    def draw(self, size: int) -> np.ndarray:
+        """Top view [size, size, 3] uint8: the wall (grey), the goal disc (green), the point (blue); wall and point
+        are at least a pixel wide, so they show at the image task's small sizes too."""
+        pixel = 2.0 / size
+        pixels = (np.arange(size) + 0.5) * pixel - 1
         x, y = np.meshgrid(pixels, -pixels)  # image rows run top (y = 1) to bottom
-        frame = np.full((RENDER_SIZE, RENDER_SIZE, 3), 255, np.uint8)
-        frame[(np.abs(y - WALL_Y) < 0.02) & (x <= WALL_X_END)] = (120, 120, 120)
+        frame = np.full((size, size, 3), 255, np.uint8)
+        frame[(np.abs(y - WALL_Y) < max(0.02, pixel / 2)) & (x <= WALL_X_END)] = (120, 120, 120)
         frame[np.hypot(x - GOAL[0], y - GOAL[1]) < GOAL_RADIUS] = (90, 190, 90)
-        frame[np.hypot(x - self.pos[0], y - self.pos[1]) < 0.04] = (40, 80, 220)
+        frame[np.hypot(x - self.pos[0], y - self.pos[1]) < max(0.04, pixel)] = (40, 80, 220)
         return frame
 
     def _obs(self) -> np.ndarray:
@@ -101,11 +110,13 @@ class PointMazeEnv(gym.Env):
         return self._obs(), 0.0 if success else -1.0, success, False, {"success": success}
 
 
-def pointmaze_expert(num_episodes: int, seed: int, noise: float = 0.5, max_steps: int = 100) -> DemoSet:
-    """Waypoint follower around the wall with Gaussian action noise (std `noise`)."""
+def pointmaze_expert(num_episodes: int, seed: int, noise: float = 0.5, max_steps: int = 100,
+                     frame_size: int | None = None) -> DemoSet:
+    """Waypoint follower around the wall with Gaussian action noise (std `noise`); with `frame_size`, each step's
+    top view at that size is recorded too, as `images["image"]` (the camera name of diffusion_policy's zarr)."""
     rng = np.random.default_rng(seed)
     env = PointMazeEnv()
-    obs_l, act_l, rew_l, ends, success = [], [], [], [], []
+    obs_l, act_l, rew_l, ends, success, frames = [], [], [], [], [], []
     for episode in range(num_episodes):
         obs, _ = env.reset(seed=episode_seed(seed, 0, episode))
         waypoint, done, steps = 0, False, 0
@@ -116,13 +127,16 @@ def pointmaze_expert(num_episodes: int, seed: int, noise: float = 0.5, max_steps
             action = np.clip(direction / max(np.linalg.norm(direction), 1e-6) + rng.normal(0, noise, 2), -1, 1)
             obs_l.append(obs)
             act_l.append(action)
+            if frame_size is not None:
+                frames.append(env.draw(frame_size))
             obs, reward, done, _, info = env.step(action)
             rew_l.append(reward)
             steps += 1
         ends.append(len(obs_l))
         success.append(done)
     return DemoSet(np.array(obs_l), np.array(act_l), np.array(rew_l), np.array(ends), np.array(success),
-                   source=f"toy-pointmaze waypoint expert (action noise std {noise})")
+                   source=f"toy-pointmaze waypoint expert (action noise std {noise})",
+                   images={"image": np.array(frames)} if frame_size is not None else None)
 
 
 # Toy tasks train small networks in seconds; these overrides apply on top of either preset.
@@ -167,4 +181,21 @@ register(Task(
     # 0.50 so; at the cpu preset's 1 update per env step with tau 0.005 it fell to 0.03 (also with a target entropy of
     # 0), and with a soft backup and the min of 2 heads added it reached 0.34.
     algo_defaults={"dsrl": {preset: {"train.utd": 0.25, "critic.tau": 0.05} for preset in ("cpu", "paper")}},
+))
+
+POINTMAZE_IMAGE_SIZE = 32
+
+
+def _pointmaze_image_env() -> gym.Env:
+    return image_env(PointMazeEnv(), lambda env: env.unwrapped.draw(POINTMAZE_IMAGE_SIZE)[None])
+
+
+# toy-pointmaze seen from above at 32x32 pixels: the actor sees the frame and the point's position, the privileged
+# critic (critic.obs full_state) also the goal offset. Small enough for the test suite to fine-tune from pixels.
+# Its demonstrations are a diffusion_policy image zarr (one camera, `data/img`).
+register(replace(
+    get_task("toy-pointmaze"), name="toy-pointmaze-image", make_env=_pointmaze_image_env,
+    make_render_env=_pointmaze_image_env, frames=FrameSpec(("image",), POINTMAZE_IMAGE_SIZE), actor_state=(0, 1),
+    expert=functools.partial(pointmaze_expert, frame_size=POINTMAZE_IMAGE_SIZE), demo_file="demos.zarr",
+    demo_source="toy-pointmaze's scripted waypoint expert, with each step's 32x32 top view",
 ))

@@ -18,6 +18,7 @@ an error, since a simulator that keeps faulting is a bug to fix, not noise to tr
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 from collections import deque
@@ -27,6 +28,7 @@ from typing import Callable
 import numpy as np
 
 from ogpo import OGPOError
+from ogpo.envs.frames import stacked_env
 from ogpo.envs.registry import Task, episode_seed
 
 
@@ -61,6 +63,8 @@ class ChunkSteps:
     faulted: list[int] = field(default_factory=list)
     """Envs whose episode a simulator fault ended in this chunk: its last good step (possibly stored with an
     earlier chunk) is the episode's end (`ReplayBuffer.close_episodes`)."""
+    images: np.ndarray | None = None  # [H, n, V, Hi, Wi, 3] uint8 frames of obs (image tasks), else None
+    next_images: np.ndarray | None = None  # [H, n, V, Hi, Wi, 3] uint8 frames of next_obs
 
     @property
     def num_steps(self) -> int:
@@ -75,19 +79,26 @@ def _finite(*values) -> bool:
     return all(np.all(np.isfinite(np.asarray(v, dtype=np.float64))) for v in values)
 
 
+def _observed_frames(env) -> np.ndarray | None:
+    """The uint8 frames [V, H, W, 3] of the env's current state for image tasks (`observation_frames()`), else None."""
+    frames = getattr(env, "observation_frames", None)
+    return None if frames is None else frames()
+
+
 def _execute(env, command: tuple) -> tuple:
     """Run one command on one env; returns `(payload, fault)`, where `fault` describes a simulator fault (or is
-    None). `("reset", seed, film)` -> (obs, frame); `("chunk", actions [h, A], steps_left, film)` -> the steps
-    taken, as tuples (next_obs, reward, terminated, truncated, success, score, frame), stopping at the episode's end, its
-    step limit or a fault, whose step is not returned. `frame` is `env.render()` with `film`, else None. ogpo's
-    own errors (a misconfigured env) are not faults and propagate."""
+    None). `("reset", seed, film)` -> (obs, frame, frames); `("chunk", actions [h, A], steps_left, film)` -> the
+    steps taken, as tuples (next_obs, reward, terminated, truncated, success, score, frame, frames), stopping at the
+    episode's end, its step limit or a fault, whose step is not returned. `frame` is `env.render()` with `film`,
+    else None; `frames` the observed camera frames of image tasks (`_observed_frames`). ogpo's own errors (a
+    misconfigured env) are not faults and propagate."""
     try:
         if command[0] == "reset":
             _, seed, film = command
             obs = env.reset(seed=seed)[0]
             if not _finite(obs):
                 return None, "non-finite observation after reset"
-            return (obs, env.render() if film else None), None
+            return (obs, env.render() if film else None, _observed_frames(env)), None
         _, actions, steps_left, film = command
         steps = []
         for action in actions[:steps_left]:
@@ -100,7 +111,7 @@ def _execute(env, command: tuple) -> tuple:
             if not _finite(next_obs, reward):
                 return steps, "non-finite observation or reward"
             steps.append((next_obs, float(reward), bool(terminated), bool(truncated), bool(info.get("success", False)),
-                          info.get("score"), env.render() if film else None))
+                          info.get("score"), env.render() if film else None, _observed_frames(env)))
             if terminated or truncated:
                 break
         return steps, None
@@ -236,6 +247,12 @@ class VecEnv:
             raise OGPOError(f"task {task.name!r} cannot render (its Task has no make_render_env); videos are "
                             "available for the robomimic, OGBench, Kitchen, Adroit, Push-T and toy tasks")
         self._make_env, self.renders = (task.make_render_env if render else task.make_env), render
+        if task.frames is not None:  # an image task draws every observation: choose the GL backend before workers start
+            from ogpo.video import prepare_rendering
+
+            prepare_rendering(task)
+            if task.frames.stack > 1:
+                self._make_env = functools.partial(stacked_env, self._make_env, task.frames.stack)
         workers = default_env_workers(task, num_envs) if workers < 0 else min(workers, num_envs)
         if workers == 0:
             self._groups = [_LocalEnvs(self._make_env, num_envs)]
@@ -248,6 +265,8 @@ class VecEnv:
         self._slots = [(g, local) for g, m in enumerate(self._members) for local in range(len(m))]  # by env index
         self.num_workers = workers
         self.obs = np.zeros((num_envs, task.obs_dim), dtype=np.float32)
+        self.frames = None if task.frame_shape is None else np.zeros((num_envs, *task.frame_shape), np.uint8)
+        """Image tasks: the frames [n, V, Hi, Wi, 3] of `obs`."""
         self.running = np.zeros(num_envs, dtype=bool)
         self.episodes_started = np.zeros(num_envs, dtype=np.int64)
         self.budget = np.zeros(num_envs, dtype=np.float64)  # episodes each env may still start
@@ -343,9 +362,11 @@ class VecEnv:
                 if fault is not None:
                     failed[i] = fault
                     continue
-                obs, frame = payload
+                obs, frame, observed = payload
                 if frame is not None:
                     self._frames[i] = [frame]
+                if self.frames is not None:
+                    self.frames[i] = self._checked_frames(observed)
                 self.budget[i] -= 1
                 self.episodes_started[i] += 1
                 self.obs[i] = obs
@@ -380,6 +401,9 @@ class VecEnv:
             truncated=np.zeros((horizon, n), bool), next_obs=np.zeros((horizon, n, obs_dim), np.float32),
             stepped=np.zeros((horizon, n), bool), success=np.zeros((horizon, n), bool), finished=[],
         )
+        if self.frames is not None:
+            out.images = np.zeros((horizon, *self.frames.shape), np.uint8)
+            out.next_images = np.zeros((horizon, *self.frames.shape), np.uint8)
         running = np.flatnonzero(self.running)
         limit = self.task.max_episode_steps
         results = self._run({int(i): ("chunk", actions[i], int(limit - self._elapsed[i]), int(i) in self._frames)
@@ -388,7 +412,7 @@ class VecEnv:
         for i, (steps, fault) in results.items():
             h = len(steps or ())
             if h:
-                next_obs, rewards, terminated, truncated, success, scores, frames = zip(*steps)
+                next_obs, rewards, terminated, truncated, success, scores, frames, observed = zip(*steps)
                 next_obs, rewards, terminated, truncated, success = map(np.asarray, (next_obs, rewards, terminated,
                                                                                     truncated, success))
                 if i in self._frames:
@@ -403,6 +427,11 @@ class VecEnv:
                 out.terminated[:h, i], out.truncated[:h, i] = terminated, truncated
                 out.next_obs[:h, i], out.stepped[:h, i], out.success[:h, i] = next_obs, True, reached
                 self.obs[i] = next_obs[-1]
+                if self.frames is not None:
+                    observed = np.stack([self._checked_frames(f) for f in observed])  # [h, V, Hi, Wi, 3]
+                    out.images[:h, i] = np.concatenate([self.frames[i][None], observed[:-1]])
+                    out.next_images[:h, i] = observed
+                    self.frames[i] = observed[-1]
                 self._elapsed[i] += h
                 self._return[i] += float(rewards.sum(dtype=np.float64))
                 self._success[i] = reached[-1]
@@ -421,6 +450,14 @@ class VecEnv:
             self._reset(np.asarray(ended, dtype=np.int64))
             ended = self._end_lost(out)
         return out
+
+    def _checked_frames(self, frames: np.ndarray | None) -> np.ndarray:
+        shape = self.task.frame_shape
+        if frames is None or frames.shape != tuple(shape) or frames.dtype != np.uint8:
+            got = "none (its env has no observation_frames())" if frames is None else f"{frames.dtype} {frames.shape}"
+            raise OGPOError(f"task {self.task.name!r} observes uint8 frames of shape {tuple(shape)}, but its env "
+                            f"returned {got}; make the env's observation_frames() match Task.frame_shape")
+        return frames
 
     def _end_lost(self, out: ChunkSteps) -> list[int]:
         """End the episodes a worker restart lost; returns their envs (to reset)."""

@@ -31,27 +31,41 @@ class Chain:
 
 
 class GenerativePolicy(nn.Module):
-    """Maps observations [B, O] to flattened action chunks [B, D = H*A] in [-1, 1] by K stochastic steps."""
+    """Maps observations [B, O] to flattened action chunks [B, D = H*A] in [-1, 1] by K stochastic steps.
+
+    An image task's policy also takes the uint8 frames [B, V, Hi, Wi, 3] of each observation (`frames`): its
+    `encoder` turns (obs, frames) into what the network conditions on, once per observation, before any chain.
+    """
 
     obs_dim: int
     act_dim: int
     horizon: int
     num_steps: int
+    encoder: nn.Module | None
+    """Image tasks: the `ObservationEncoder` of (state, frames), trained with the policy; None: the state alone."""
 
     @property
     def chunk_dim(self) -> int:
         return self.horizon * self.act_dim
 
-    def bc_loss(self, obs: Tensor, actions: Tensor) -> Tensor:
+    @property
+    def condition_dim(self) -> int:
+        return self.obs_dim if self.encoder is None else self.encoder.out_dim
+
+    def condition(self, obs: Tensor, frames: Tensor | None = None) -> Tensor:
+        """What the network conditions on: obs [B, O] itself, or the encoder's features [B, E] of obs and frames."""
+        return obs if self.encoder is None else self.encoder(obs, frames)
+
+    def bc_loss(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
         """Generative (behaviour-cloning) loss on obs [B, O], actions [B, D]; a scalar."""
         raise NotImplementedError
 
     def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
-                     with_log_prob: bool = True) -> Chain:
+                     with_log_prob: bool = True, frames: Tensor | None = None) -> Chain:
         """Roll `group_size` chains per observation without autograd (log_prob stays 0 without `with_log_prob`)."""
         raise NotImplementedError
 
-    def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
+    def chain_log_prob(self, obs: Tensor, latents: Tensor, frames: Tensor | None = None) -> Tensor:
         """Log-prob [B, G] of stored latents [B, G, K+1, D] under this policy, all K steps in one batched pass."""
         raise NotImplementedError
 
@@ -61,9 +75,10 @@ class GenerativePolicy(nn.Module):
         raise NotImplementedError
 
     @torch.no_grad()
-    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
         """One action chunk per observation: [B, D] in [-1, 1]."""
-        return self.sample_chain(obs, 1, mode, generator, with_log_prob=False).actions[:, 0]
+        return self.sample_chain(obs, 1, mode, generator, with_log_prob=False, frames=frames).actions[:, 0]
 
 
 class GaussianChainPolicy(GenerativePolicy):
@@ -104,8 +119,9 @@ class GaussianChainPolicy(GenerativePolicy):
 
     @torch.no_grad()
     def sample_chain(self, obs: Tensor, group_size: int, mode: str = "sde", generator: torch.Generator | None = None,
-                     with_log_prob: bool = True) -> Chain:
+                     with_log_prob: bool = True, frames: Tensor | None = None) -> Chain:
         self._check_mode(mode)
+        obs = self.condition(obs, frames)
         if with_log_prob and mode == "sde":
             self.check_log_prob_defined()
         batch = obs.shape[0]
@@ -134,8 +150,9 @@ class GaussianChainPolicy(GenerativePolicy):
                 x = x + self.step_std[k] * self._step_noise(x.shape, x.device, generator)
         return x.clamp(-1.0, 1.0)
 
-    def chain_log_prob(self, obs: Tensor, latents: Tensor) -> Tensor:
+    def chain_log_prob(self, obs: Tensor, latents: Tensor, frames: Tensor | None = None) -> Tensor:
         self.check_log_prob_defined()
+        obs = self.condition(obs, frames)
         steps = torch.arange(self.num_steps, device=latents.device)  # [K]
         mean = self.step_mean(latents[:, :, :-1], steps, obs[:, None, None, :], stochastic=True)  # [B, G, K, D]
         log_prob = gaussian_log_prob(latents[:, :, 1:], mean, self.step_std[:, None]).sum((-1, -2))

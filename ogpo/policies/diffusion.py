@@ -37,7 +37,7 @@ import math
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from ogpo.config import PolicyConfig
 from ogpo.policies.base import GaussianChainPolicy, build_network
@@ -56,11 +56,11 @@ def cosine_alphas_cumprod(num_steps: int) -> tuple[Tensor, Tensor]:
 
 
 class DiffusionPolicy(GaussianChainPolicy):
-    def __init__(self, obs_dim: int, act_dim: int, cfg: PolicyConfig):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: PolicyConfig, encoder: nn.Module | None = None):
         super().__init__()
         self.obs_dim, self.act_dim, self.horizon, self.num_steps = obs_dim, act_dim, cfg.horizon, cfg.denoising_steps
-        self.cfg = cfg
-        self.epsilon = build_network(obs_dim, self.chunk_dim, cfg)
+        self.cfg, self.encoder = cfg, encoder
+        self.epsilon = build_network(self.condition_dim, self.chunk_dim, cfg)
         K = self.num_steps
         betas, abar = cosine_alphas_cumprod(K)
         # Schedule by diffusion time t = 0..K.
@@ -84,8 +84,9 @@ class DiffusionPolicy(GaussianChainPolicy):
             self.register_buffer(name, value.to(dtype), persistent=False)
         self.min_step_std = float(per_step["step_std"].min())  # a Python float: no device sync per call
 
-    def bc_loss(self, obs: Tensor, actions: Tensor) -> Tensor:
+    def bc_loss(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
         """DDPM denoising loss: MSE of eps(x_t, t/K | s) against eps at t ~ U{1..K}."""
+        obs = self.condition(obs, frames)
         noise = torch.randn_like(actions)
         t = torch.randint(1, self.num_steps + 1, (actions.shape[0],), device=actions.device)
         abar = self.alphas_cumprod[t][:, None]

@@ -21,18 +21,18 @@ from __future__ import annotations
 
 import torch
 import torch.nn.functional as F
-from torch import Tensor
+from torch import Tensor, nn
 
 from ogpo.config import PolicyConfig
 from ogpo.policies.base import GaussianChainPolicy, build_network
 
 
 class FlowPolicy(GaussianChainPolicy):
-    def __init__(self, obs_dim: int, act_dim: int, cfg: PolicyConfig):
+    def __init__(self, obs_dim: int, act_dim: int, cfg: PolicyConfig, encoder: nn.Module | None = None):
         super().__init__()
         self.obs_dim, self.act_dim, self.horizon, self.num_steps = obs_dim, act_dim, cfg.horizon, cfg.denoising_steps
-        self.cfg = cfg
-        self.velocity = build_network(obs_dim, self.chunk_dim, cfg)
+        self.cfg, self.encoder = cfg, encoder
+        self.velocity = build_network(self.condition_dim, self.chunk_dim, cfg)
         times = torch.arange(self.num_steps, dtype=torch.float32) / self.num_steps  # t_k, [K]
         step_std = cfg.sigma * torch.sqrt(1.0 - times)  # s_k, [K]
         self.register_buffer("times", times, persistent=False)
@@ -40,8 +40,9 @@ class FlowPolicy(GaussianChainPolicy):
         # (s_k^2 / 2) / (1 - t_k): multiplies (t*v - x) to give the drift correction of step k.
         self.register_buffer("score_coef", 0.5 * step_std**2 / (1.0 - times), persistent=False)
 
-    def bc_loss(self, obs: Tensor, actions: Tensor) -> Tensor:
+    def bc_loss(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
         """Conditional flow matching: regress v(x_t, t | s) onto a - eps at t ~ U(0, 1)."""
+        obs = self.condition(obs, frames)
         noise = torch.randn_like(actions)
         t = torch.rand(actions.shape[0], device=actions.device)
         x_t = t[:, None] * actions + (1 - t[:, None]) * noise

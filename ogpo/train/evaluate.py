@@ -22,7 +22,7 @@ from ogpo.config import RunConfig
 from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
-from ogpo.policies import GenerativePolicy, make_policy
+from ogpo.policies import GenerativePolicy, task_policy
 from ogpo.train.checkpoint import load_checkpoint
 from ogpo.video import VideoRequest
 
@@ -37,11 +37,11 @@ def discounted_returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
 
 @dataclass
 class ValueProbe:
-    """The Q-vs-Monte-Carlo diagnostic (the authors' plot_q_vs_mc): `q(obs, chunks)` scores each executed chunk
-    (normalised obs [n, O], chunks [n, D] -> [n]); after its episode ends it is paired with the discounted return
+    """The Q-vs-Monte-Carlo diagnostic (the authors' plot_q_vs_mc): `q(obs, chunks, frames)` scores each executed
+    chunk (normalised obs [n, O], chunks [n, D], image tasks' frames or None -> [n]); after its episode ends it is paired with the discounted return
     actually collected from that decision point on, in the training reward (success bonus included)."""
 
-    q: Callable[[Tensor, Tensor], Tensor]
+    q: Callable[[Tensor, Tensor, Tensor | None], Tensor]
     gamma: float
     success_bonus: float = 0.0
     pairs: list[tuple[float, float]] = field(default_factory=list)
@@ -81,9 +81,14 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
     while not envs.all_idle:
         running = np.flatnonzero(envs.running)
         obs = normalizer.obs(envs.obs[running], device)
-        chunks = policy.sample(obs, mode, generator)
+        if envs.frames is None:
+            frames = None
+            chunks = policy.sample(obs, mode, generator)
+        else:  # image tasks: each observation's camera frames too
+            frames = torch.as_tensor(envs.frames[running], device=device)
+            chunks = policy.sample(obs, mode, generator, frames=frames)
         if probe is not None:
-            for env, q in zip(running, probe.q(obs, chunks).tolist()):
+            for env, q in zip(running, probe.q(obs, chunks, frames).tolist()):
                 decisions[env].append((q, len(rewards[env])))
         actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
         actions[running] = normalizer.actions_to_env(chunks)
@@ -132,7 +137,7 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
         raise OGPOError(f"checkpoint {path} was saved for {meta['task']['name']} with observation/action sizes "
                         f"{meta['task']['obs_dim']}/{meta['task']['act_dim']}, the registered task now has "
                         f"{task.obs_dim}/{task.act_dim}")
-    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    policy = task_policy(task, cfg.policy).to(device)
     normalizer = Normalizer.from_dict(meta["normalizer"])
     if acting == "algorithm":  # the method acts with more than its policy (best-of-N under Q, noise/edit policies)
         algo = make_algorithm(policy, cfg, device)

@@ -29,7 +29,7 @@ from ogpo.data.demoset import DemoSet
 from ogpo.envs.registry import task_from_metadata
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
-from ogpo.policies import make_policy
+from ogpo.policies import task_policy
 from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs
@@ -67,7 +67,9 @@ def add_chunk(replay: ReplayBuffer, chunk: ChunkSteps, normalizer: Normalizer, d
                    torch.as_tensor(chunk.terminated[j, rows], device=device),
                    torch.as_tensor(chunk.truncated[j, rows], device=device),
                    normalizer.obs(chunk.next_obs[j, rows], device),
-                   torch.as_tensor(chunk.success[j, rows], device=device))
+                   torch.as_tensor(chunk.success[j, rows], device=device),
+                   *(() if chunk.images is None else (torch.as_tensor(chunk.images[j, rows], device=device),
+                                                      torch.as_tensor(chunk.next_images[j, rows], device=device))))
     if chunk.faulted:
         replay.close_episodes(torch.as_tensor(chunk.faulted, device=device))
 
@@ -128,7 +130,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         task = task_from_metadata(init_meta["task"])  # the BC data's environment (robomimic env_args) if recorded
         normalizer = Normalizer.from_dict(init_meta["normalizer"])
         run = RunDir(run_path, cfg)
-    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
+    policy = task_policy(task, cfg.policy)
     if not resume:
         try:
             policy.load_state_dict(init_states["policy"])
@@ -140,7 +142,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     if hasattr(algo, "make_replay"):  # a method whose buffer keeps more per step (Cal-QL: Monte-Carlo returns)
         replay = algo.make_replay(rows, t.buffer_capacity, task.obs_dim, task.act_dim)
     else:
-        replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device)
+        replay = ReplayBuffer(rows, t.buffer_capacity, task.obs_dim, task.act_dim, device, frame_shape=task.frame_shape)
     offline_critic = pretrains_critic_offline(cfg)  # calql, wsrl, qc: train/critic_pretrain.py
     if not resume and offline_critic:
         if demos is None:
@@ -158,6 +160,9 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         state = LoopState(**meta["loop"])
         set_rng_state(states["rng"], meta["rng"])
     elif t.demos_in_buffer:
+        if task.frames is not None:
+            raise OGPOError(f"train.demos_in_buffer is not available for image tasks ({task.name}) yet: the replay "
+                            "buffer takes their frames online only; fine-tune without it (the paper's setting)")
         if demos is None:
             raise OGPOError("train.demos_in_buffer is set but no demonstrations were given (pass --demos)")
         demos.check_matches(task.obs_dim, task.act_dim, task.name)
@@ -175,7 +180,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         probe = None
         if hasattr(algo, "critic") and algo.scores_action_chunks:  # Q vs Monte Carlo (DPPO has no Q; DSRL's is Q(s, w))
             how = cfg.critic.target_aggregation
-            probe = ValueProbe(lambda obs, chunks: aggregate(algo.critic_target(obs, chunks), how),
+            probe = ValueProbe(lambda obs, chunks, frames=None: aggregate(algo.critic_target(obs, chunks, frames), how),
                                cfg.critic.discount, t.success_bonus)
         video = None
         if t.video_every > 0 and state.env_steps >= state.next_video:  # film this evaluation's first episodes
@@ -260,7 +265,9 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                     return {"interrupted_at": state.env_steps}
                 continue
             with torch.no_grad():
-                chunks = algo.act(normalizer.obs(obs_running, device), "sde")
+                obs = normalizer.obs(obs_running, device)
+                chunks = (algo.act(obs, "sde") if envs.frames is None else
+                          algo.act(obs, "sde", frames=torch.as_tensor(envs.frames, device=device)))
             tick = time.perf_counter()
             chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
             timing["sim"] += time.perf_counter() - tick

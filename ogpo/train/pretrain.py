@@ -22,9 +22,11 @@ from ogpo import Interrupted, OGPOError
 from ogpo.algos.base import check_finite
 from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
+from ogpo.encoders import augment_frames
+from ogpo.envs.frames import demo_frames
 from ogpo.envs.registry import get_task
 from ogpo.normalization import Normalizer
-from ogpo.policies import make_policy
+from ogpo.policies import task_policy
 from ogpo.policies.base import set_hidden_precision
 from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from ogpo.train.evaluate import evaluate, make_eval_envs
@@ -51,7 +53,7 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
     if p.eval_episodes < 1:
         raise OGPOError(f"pretrain.eval_episodes is {p.eval_episodes}: clip-BC stops on evaluated success and the "
                         "checkpoint records it, so evaluate at least 1 episode (50 for a 2%-resolution estimate)")
-    task = get_task(t.task).in_env(demos.env_meta)
+    task = get_task(t.task).in_env(demos.env_meta).with_frame_stack(cfg.policy.frame_stack)
     demos.check_matches(task.obs_dim, task.act_dim, task.name)
     demos.check_action_bounds(task.action_low, task.action_high, task.name)
     seed_everything(t.seed, t.threads)
@@ -63,7 +65,8 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
     obs_raw, chunks_raw = demos.action_chunks(cfg.policy.horizon)
     obs = normalizer.obs(obs_raw, device)  # [N, O]
     chunks = normalizer.actions_from_env(chunks_raw, device).reshape(len(obs), -1)  # [N, H*A]
-    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy).to(device)
+    frames = None if task.frames is None else torch.as_tensor(demo_frames(demos, task.frames), device=device)  # [N, V, Hi, Wi, 3]
+    policy = task_policy(task, cfg.policy).to(device)
     set_hidden_precision(policy, t.precision, device)
     optimizer = torch.optim.AdamW(policy.parameters(), lr=p.lr)
     clip = 0 < p.clip_threshold <= 1
@@ -109,7 +112,8 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
                 if stop.requested:
                     save_stopped(stop.requested)
                 index = torch.randint(len(obs), (p.batch_size,), device=device)
-                loss = policy.bc_loss(obs[index], chunks[index])
+                loss = policy.bc_loss(obs[index], chunks[index],
+                                      None if frames is None else augment_frames(frames[index], cfg.policy.image_shift))
                 check_finite("BC loss", loss)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
