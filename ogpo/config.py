@@ -85,7 +85,7 @@ class CriticConfig:
     success_batch: str = "extra"
     """With actor.critic_on_success: extra (a second full TD update on a success batch, authors) or half (half of each batch)."""
     obs: str = "image"
-    """Image tasks: what the critics see: image (their own encoder on the frames + proprioception) or full_state (the privileged state)."""
+    """Image tasks: what the critics see: image (their own encoder), shared (the actor's encoder, not trained by TD) or full_state (privileged)."""
 
 
 @dataclass
@@ -496,7 +496,7 @@ ALGO_PRESET_SCALES: dict[str, dict[str, dict[str, Any]]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
-    "critic.obs": ("image", "full_state"),
+    "critic.obs": ("image", "shared", "full_state"),
     "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
     "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16", "auto"),
     "actor.advantage": ("vanilla", "conservative"),

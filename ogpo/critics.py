@@ -6,6 +6,7 @@ Each head is a LayerNorm MLP; the M heads' weights are stacked so every layer is
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -38,15 +39,19 @@ class EnsembleLayerNorm(nn.Module):
 
 
 class CriticEnsemble(HiddenAutocast):
-    """Q_m(s, a) for all M heads at once. An image task's critics see either their own `encoder`'s features of
-    (state, frames), computed once per state and shared by the heads, or the privileged full state (no encoder)."""
+    """Q_m(s, a) for all M heads at once. An image task's critics see their own `encoder`'s features of (state,
+    frames), computed once per state and shared by the heads; or the actor's encoder's features, without gradient
+    (`read_features_of`); or the privileged full state (neither)."""
 
-    def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig, encoder: nn.Module | None = None):
+    def __init__(self, obs_dim: int, chunk_dim: int, cfg: CriticConfig, encoder: nn.Module | None = None,
+                 features_dim: int | None = None):
+        """`features_dim`: the size of the features `read_features_of` will give, in place of obs_dim."""
         super().__init__()
         self.num_heads = cfg.num_critics
         self.encoder = encoder
+        self._features_of: list[nn.Module] = []  # the actor's encoder (not a submodule: its weights are the actor's)
         layers: list[nn.Module] = []
-        in_dim = (obs_dim if encoder is None else encoder.out_dim) + chunk_dim
+        in_dim = (encoder.out_dim if encoder is not None else features_dim or obs_dim) + chunk_dim
         for _ in range(cfg.num_layers):
             layers.append(EnsembleLinear(self.num_heads, in_dim, cfg.hidden_dim))
             if cfg.layer_norm:
@@ -56,9 +61,26 @@ class CriticEnsemble(HiddenAutocast):
         layers.append(EnsembleLinear(self.num_heads, in_dim, 1))
         self.net = nn.Sequential(*layers)
 
+    def read_features_of(self, encoder: nn.Module) -> None:
+        """See states through `encoder`'s features (an actor's; `critic.obs shared`), which TD does not train."""
+        self._features_of = [encoder]
+
+    def __deepcopy__(self, memo):
+        """A copy (the target critic) leaves out the actor's encoder it reads; give it one by `read_features_of`."""
+        copied = nn.Module.__new__(type(self))
+        memo[id(self)] = copied
+        copied.__dict__.update(copy.deepcopy({k: v for k, v in self.__dict__.items() if k != "_features_of"}, memo))
+        copied._features_of = []
+        return copied
+
     def condition(self, obs: Tensor, frames: Tensor | None = None) -> Tensor:
-        """What the heads see of a state: obs [N, O] itself, or the encoder's features [N, E] of obs and frames."""
-        return obs if self.encoder is None else self.encoder(obs, frames)
+        """What the heads see of a state: obs [N, O] itself, or encoder features [N, E] of obs and frames."""
+        if self.encoder is not None:
+            return self.encoder(obs, frames)
+        if self._features_of:
+            with torch.no_grad():
+                return self._features_of[0](obs, frames)
+        return obs
 
     def forward(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
         """obs [N, O], actions [N, D] (image critics: frames [N, V, Hi, Wi, 3]) -> Q [M, N]."""

@@ -119,6 +119,26 @@ def test_the_actor_sees_frames_and_proprioception_and_a_privileged_critic_the_fu
     assert not torch.allclose(own.critic(obs, chunks, frames.flip(2)), q)
 
 
+def test_a_shared_critic_reads_the_actors_encoder_which_td_does_not_train():
+    algo = image_algo("shared")
+    assert algo.critic.encoder is None and algo.critic_target.encoder is None
+    encoder_params = {id(p) for p in algo.policy.encoder.parameters()}
+    assert encoder_params.isdisjoint(id(p) for p in algo.critic.parameters())  # not in the critics' optimiser
+    assert not any(key.startswith("encoder") for key in algo.critic.state_dict())
+    obs = torch.randn(6, 4)
+    frames = torch.randint(0, 256, (6, 1, POINTMAZE_IMAGE_SIZE, POINTMAZE_IMAGE_SIZE, 3), dtype=torch.uint8)
+    chunks = torch.rand(6, algo.policy.chunk_dim) * 2 - 1
+    algo.critic(obs, chunks, frames).sum().backward()
+    assert all(p.grad is None for p in algo.policy.encoder.parameters())
+    assert any(p.grad is not None for p in algo.critic.parameters())
+    before, online = algo.critic_target(obs, chunks, frames), algo.critic(obs, chunks, frames).detach()
+    with torch.no_grad():  # the target critic reads the EMA actor's encoder, the online critic the online one's
+        for p in algo.policy_target.encoder.parameters():
+            p.add_(0.1)
+    assert not torch.allclose(algo.critic_target(obs, chunks, frames), before)
+    torch.testing.assert_close(algo.critic(obs, chunks, frames).detach(), online)
+
+
 def test_methods_that_read_states_only_refuse_an_image_task():
     with pytest.raises(OGPOError, match="learns from state vectors only.*ogpo, ogpo\\+ or ogpo\\+ca"):
         image_algo("image", algo="qc")

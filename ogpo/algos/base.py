@@ -110,10 +110,16 @@ class Algorithm:
                             "frames; fine-tune image tasks with ogpo, ogpo+ or ogpo+ca")
         self.policy = policy.to(self.device)
         self.policy_target = copy.deepcopy(self.policy).requires_grad_(False)
-        # An image task's critics get their own encoder, or read the privileged full state (critic.obs full_state).
-        critic_encoder = policy.encoder.fresh_copy() if policy.encoder is not None and cfg.critic.obs == "image" else None
-        self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic, critic_encoder).to(self.device)
+        # An image task's critics get their own encoder (critic.obs image), read the actor's encoder features
+        # (shared: the online critic the online actor's, the target critic the EMA actor's), or the full state.
+        critic_obs = cfg.critic.obs if policy.encoder is not None else "full_state"
+        self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic,
+                                     policy.encoder.fresh_copy() if critic_obs == "image" else None,
+                                     policy.encoder.out_dim if critic_obs == "shared" else None).to(self.device)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        if critic_obs == "shared":
+            self.critic.read_features_of(self.policy.encoder)
+            self.critic_target.read_features_of(self.policy_target.encoder)
         # Fused AdamW updates all tensors in one kernel (2-3x faster than the per-parameter loop on CPU too).
         self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay,
                                             fused=True)
