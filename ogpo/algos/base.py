@@ -225,7 +225,7 @@ class Algorithm:
 
     def td_loss(self, batch: SequenceBatch) -> tuple[Tensor, Tensor, Tensor]:
         """The critics' TD loss on `batch`, their values q [M, B] and the targets [B]."""
-        with torch.no_grad():
+        with torch.no_grad():  # methods that read states only override target_next_q without frames
             next_q, how = (self.target_next_q(batch.next_obs) if batch.next_images is None else
                            self.target_next_q(batch.next_obs, self.augment(batch.next_images)))
             target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
