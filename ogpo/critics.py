@@ -65,6 +65,11 @@ class CriticEnsemble(HiddenAutocast):
         """See states through `encoder`'s features (an actor's; `critic.obs shared`), which TD does not train."""
         self._features_of = [encoder]
 
+    @property
+    def reads_frames(self) -> bool:
+        """Whether `condition` looks at frames (own or the actor's encoder); the privileged critic does not."""
+        return self.encoder is not None or bool(self._features_of)
+
     def __deepcopy__(self, memo):
         """A copy (the target critic) leaves out the actor's encoder it reads; give it one by `read_features_of`."""
         copied = nn.Module.__new__(type(self))

@@ -95,6 +95,7 @@ def test_the_actor_sees_frames_and_proprioception_and_a_privileged_critic_the_fu
     frames = torch.randint(0, 256, (5, 1, POINTMAZE_IMAGE_SIZE, POINTMAZE_IMAGE_SIZE, 3), dtype=torch.uint8)
     privileged = image_algo("full_state")
     assert privileged.critic.encoder is None and privileged.policy.encoder is not None
+    assert not privileged.critic.reads_frames  # so TD does not random-shift frames for it
 
     def act(o, f):
         return privileged.policy.sample(o, "sde", torch.Generator().manual_seed(3), frames=f)
@@ -112,7 +113,7 @@ def test_the_actor_sees_frames_and_proprioception_and_a_privileged_critic_the_fu
     torch.testing.assert_close(privileged.critic(obs, chunks, frames.flip(2)), q)  # and not the frames
 
     own = image_algo("image")
-    assert own.critic.encoder is not None
+    assert own.critic.encoder is not None and own.critic.reads_frames
     assert {id(p) for p in own.critic.encoder.parameters()}.isdisjoint(id(p) for p in own.policy.parameters())
     q = own.critic(obs, chunks, frames)
     torch.testing.assert_close(own.critic(goal_moved, chunks, frames), q)
@@ -122,6 +123,7 @@ def test_the_actor_sees_frames_and_proprioception_and_a_privileged_critic_the_fu
 def test_a_shared_critic_reads_the_actors_encoder_which_td_does_not_train():
     algo = image_algo("shared")
     assert algo.critic.encoder is None and algo.critic_target.encoder is None
+    assert algo.critic.reads_frames and algo.critic_target.reads_frames
     encoder_params = {id(p) for p in algo.policy.encoder.parameters()}
     assert encoder_params.isdisjoint(id(p) for p in algo.critic.parameters())  # not in the critics' optimiser
     assert not any(key.startswith("encoder") for key in algo.critic.state_dict())

@@ -229,7 +229,9 @@ class Algorithm:
             next_q, how = (self.target_next_q(batch.next_obs) if batch.next_images is None else
                            self.target_next_q(batch.next_obs, self.augment(batch.next_images)))
             target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
-        q = self.critic(batch.obs, batch.actions, self.augment(batch.images))  # [M, B]
+        # the privileged (full-state) critic ignores frames, so they are not augmented for it
+        frames = self.augment(batch.images) if batch.images is not None and self.critic.reads_frames else None
+        q = self.critic(batch.obs, batch.actions, frames)  # [M, B]
         return critic_loss(q, target), q, target
 
     def td_step(self, batch: SequenceBatch) -> dict[str, Tensor]:
