@@ -108,6 +108,8 @@ class ActorConfig:
     """PPO clip epsilon on the chain ratio."""
     tau: float = 0.005
     """EMA rate of the target (old) actor that samples chains and acts."""
+    critic_warmup_updates: int = 0
+    """Critic updates before the first actor update, so the actor follows a critic that has learnt the start's values (0: from the first)."""
     advantage: str = "vanilla"
     """Advantage over the ensemble: vanilla (aggregate then centre) or conservative (sign consensus)."""
     extraction: str = "ppo"

@@ -379,3 +379,15 @@ def test_actor_update_every_sets_the_actor_to_critic_update_ratio():
     for _ in range(9):
         algo.update(replay)
     assert (algo.critic_updates, algo.actor_updates) == (9, 3)
+
+
+def test_the_actor_waits_for_the_critic_warmup_then_keeps_its_ratio():
+    algo = tiny_algo(**{"train.actor_update_every": 2, "actor.critic_warmup_updates": 5})
+    replay = filled_replay()
+    before = [p.detach().clone() for p in algo.policy.parameters()]
+    reports = [algo.update(replay) for _ in range(5)]
+    assert algo.actor_updates == 0 and not any("actor/grad_norm" in r for r in reports)
+    assert all(torch.equal(p, q) for p, q in zip(before, algo.policy.parameters()))
+    reports = [algo.update(replay) for _ in range(4)]
+    assert (algo.critic_updates, algo.actor_updates) == (9, 2)
+    assert ["actor/grad_norm" in r for r in reports] == [True, False, True, False]

@@ -265,8 +265,10 @@ class Algorithm:
         raise NotImplementedError
 
     def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:
-        """One critic update, and an actor update on every `train.actor_update_every`-th call."""
-        with_actor = self.critic_updates % self.cfg.train.actor_update_every == 0
+        """One critic update, and after `actor.critic_warmup_updates` an actor update on every
+        `train.actor_update_every`-th call."""
+        since_warmup = self.critic_updates - self.cfg.actor.critic_warmup_updates
+        with_actor = since_warmup >= 0 and since_warmup % self.cfg.train.actor_update_every == 0
         metrics = self.update_critic(replay)
         if with_actor:
             metrics.update(self.update_actor(replay))
