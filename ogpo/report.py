@@ -17,6 +17,7 @@ import numpy as np
 from scipy import stats
 
 from ogpo import OGPOError
+from ogpo.config import RunConfig
 from ogpo.train.rundir import q_vs_mc_figure, read_q_vs_mc
 
 CONFIDENCE = 0.95
@@ -114,13 +115,22 @@ class Run:
 
 
 def config_value(config: dict, key: str, where: Path):
-    """The value of a dotted key such as `actor.extraction` in a config.json dict."""
+    """The value of a dotted key such as `actor.extraction` in a config.json dict. A config field that the run's
+    file lacks was added after the run was written; the run ran with that field's default, which is read."""
     value = config
     for part in key.split("."):
         if not isinstance(value, dict) or part not in value:
-            raise OGPOError(f"--label-by {key}: {where / 'config.json'} has no such key")
+            return _field_default(config, key, where)
         value = value[part]
     return value
+
+
+def _field_default(config: dict, key: str, where: Path):
+    resolved = RunConfig.from_dict(config)
+    section, _, name = key.partition(".")
+    if not hasattr(resolved, section) or not hasattr(getattr(resolved, section), name):
+        raise OGPOError(f"--label-by {key}: {where / 'config.json'} has no such key, and no config field is called so")
+    return getattr(getattr(resolved, section), name)
 
 
 def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | None = None,

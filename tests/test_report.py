@@ -118,6 +118,12 @@ def test_runs_group_by_sweep_label_and_label_by(tmp_path):
                       "ogpo+ actor.extraction=ppo": [0, 1]}
     with pytest.raises(OGPOError, match="actor.nope"):
         find_runs([tmp_path], ("actor.nope",))
+    # a run written before a config field existed reads as that field's default
+    config = json.loads((tmp_path / "bon0" / "config.json").read_text())
+    del config["actor"]["critic_warmup_updates"]
+    (tmp_path / "bon0" / "config.json").write_text(json.dumps(config))
+    runs = find_runs([tmp_path / "bon0", tmp_path / "ppo0"], ("actor.critic_warmup_updates",))
+    assert sorted(r.label for r in runs) == ["ogpo+ actor.critic_warmup_updates=0"] * 2
 
 
 def test_cli_writes_plot_markdown_and_json(tmp_path, capsys):
