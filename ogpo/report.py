@@ -238,16 +238,25 @@ def last_q_vs_mc(runs: list[Run], max_env_steps: int | None) -> tuple[list[float
     return q, mc, per_run
 
 
+def legend_labels(labels: list[str]) -> list[str]:
+    """The labels without the words all of them share (e.g. `--label-by` values that do not vary), so a legend
+    of long labels shows what tells its lines apart."""
+    words = [label.split(" ") for label in labels]
+    shared = set.intersection(*map(set, words)) if len(labels) > 1 else set()
+    return [" ".join(w for w in label_words if w not in shared) or label for label, label_words in zip(labels, words)]
+
+
 def plot_task(task: str, labels: dict[str, dict], path: Path, title: str | None = None) -> Path:
-    """Mean success rate against env steps, one line and 95% band per label, dotted lines at the thresholds."""
+    """Mean success rate against env steps, one line and 95% band per label, dotted lines at the thresholds.
+    The legend names what differs between the labels, below the axes."""
     # The Figure API without pyplot: no global backend state, and it renders with Agg.
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(7, 4.5))
     ax = fig.subplots()
-    for label, summary in labels.items():
+    for (label, summary), shown in zip(labels.items(), legend_labels(list(labels))):
         curve = summary["curve"]
-        (line,) = ax.plot(curve["env_steps"], curve["mean"], label=f"{label} (n={len(summary['seeds'])})")
+        (line,) = ax.plot(curve["env_steps"], curve["mean"], label=f"{shown} (n={len(summary['seeds'])})")
         if curve["ci_low"] is not None:
             # Drawn within [0, 1], where success rates live (the table keeps the unclipped t interval).
             ax.fill_between(curve["env_steps"], np.clip(curve["ci_low"], 0, 1), np.clip(curve["ci_high"], 0, 1),
@@ -258,10 +267,10 @@ def plot_task(task: str, labels: dict[str, dict], path: Path, title: str | None 
     ax.set_ylabel("success rate")
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize="small")
+    ax.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.14), frameon=False)
     ax.set_title(f"{title}: {task}" if title else task)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")  # with the legend below the axes
     return path
 
 

@@ -16,6 +16,7 @@ from ogpo.report import (
     find_runs,
     group_runs,
     iqm,
+    legend_labels,
     steps_to_threshold,
     summarize,
     t_interval,
@@ -193,3 +194,10 @@ def test_report_pools_the_last_q_vs_mc_evaluation_and_reads_the_chosen_metric(tm
     acting, _ = build_report([tmp_path], tmp_path / "acting", metric="eval_acting")
     assert acting["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]["final"]["mean"] == 1.0
     assert "steps to 95%" in text
+
+
+def test_legend_labels_keep_only_the_words_that_differ():
+    labels = ["ogpo+ actor.lr=0.0001 actor.tau=0.02", "ogpo+ actor.lr=1e-05 actor.tau=0.02", "ogpo actor.lr=0.0001 actor.tau=0.02"]
+    assert legend_labels(labels) == ["ogpo+ actor.lr=0.0001", "ogpo+ actor.lr=1e-05", "ogpo actor.lr=0.0001"]
+    assert legend_labels(["ogpo+ actor.lr=0.0001"]) == ["ogpo+ actor.lr=0.0001"]  # one line keeps its whole label
+    assert legend_labels(["ogpo+", "ogpo+ x=1"]) == ["ogpo+", "x=1"]
