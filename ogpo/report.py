@@ -204,7 +204,9 @@ def summarize(runs: list[Run], root: Path | None = None) -> dict:
     dip_value, dip_step = dip(grid, mean)
     summary = {
         "seeds": [r.seed for r in runs], "runs": [str(r.path.relative_to(root) if root else r.path) for r in runs],
-        "env_steps": sorted({r.env_steps for r in runs}), "eval_episodes": sorted({r.eval_episodes for r in runs}),
+        "env_steps": sorted({r.env_steps for r in runs}), "evaluated_to": int(grid[-1]),
+        "eval_every": min(r.eval_every for r in runs),
+        "eval_episodes": sorted({r.eval_episodes for r in runs}),
         "start": float(mean[0]),
         "final": {"mean": float(final_mean), "ci": None if final_half is None else float(final_half),
                   "values": final.tolist()},
@@ -287,7 +289,14 @@ def _row(label: str, s: dict) -> list[str]:
     dip_cell = f"{s['dip']['value']:.2f}" + (f" at {s['dip']['env_steps']:,}" if s["dip"]["value"] > 0 else "")
     return [label, str(n), f"{s['start']:.2f}", final, final_iqm,
             *(_steps_cell(s["steps_to"][str(t)], n) for t in THRESHOLDS), dip_cell,
-            "/".join(f"{v:,}" for v in s["env_steps"]), "/".join(map(str, s["eval_episodes"]))]
+            env_steps_cell(s), "/".join(map(str, s["eval_episodes"]))]
+
+
+def env_steps_cell(s: dict) -> str:
+    """The budget, and where the seeds' common evaluations end when that is short of it (a stopped sweep)."""
+    budget = "/".join(f"{v:,}" for v in s["env_steps"])
+    short = s["evaluated_to"] < min(s["env_steps"]) - s["eval_every"] / 2
+    return f"{s['evaluated_to']:,} of {budget}" if short else budget
 
 
 def markdown(report: dict) -> str:
@@ -314,7 +323,8 @@ def markdown(report: dict) -> str:
     lines.append("Success rates over seeds, each run interpolated onto a common grid up to the last env step every "
                  "seed reached. start: mean at step 0 (the BC policy); final: each seed's last evaluation; steps to "
                  "X%: first grid step where the mean curve reaches X% (seeds reaching it on their own); dip: start "
-                 "minus the minimum of the mean curve, and where it occurs.")
+                 "minus the minimum of the mean curve, and where it occurs; env steps: the budget (\"X of budget\" "
+                 "where the seeds' evaluations stop at X, as in a sweep that has not finished).")
     return "\n".join(lines) + "\n"
 
 

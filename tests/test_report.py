@@ -13,6 +13,7 @@ from ogpo.report import (
     bootstrap_iqm_ci,
     common_grid,
     dip,
+    env_steps_cell,
     find_runs,
     group_runs,
     iqm,
@@ -98,6 +99,9 @@ def test_curves_on_the_common_grid_thresholds_and_dip(tmp_path):
     assert s["start"] == pytest.approx(0.4)
     assert s["dip"]["value"] == pytest.approx(0.4 - mean[1]) and s["dip"]["env_steps"] == 2000
     assert dip(np.array([0, 1, 2]), np.array([0.5, 0.6, 0.7])) == (0.0, 0)  # never below the start
+    assert env_steps_cell(s) == "8,000"  # the seeds reached their budget
+    stopped = summarize(find_runs([write_run(tmp_path / "c", SEED_A[:3], seed=0)]))  # a run stopped at 4k of 8k
+    assert stopped["evaluated_to"] == 4000 and env_steps_cell(stopped) == "4,000 of 8,000"
     assert s["final"]["mean"] == pytest.approx(0.85)
     assert s["final"]["ci"] == pytest.approx(T_975[1] * np.std([0.9, 0.8], ddof=1) / math.sqrt(2))
     assert s["final_iqm"] is None  # fewer than 5 seeds
