@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import fcntl
 import json
 import os
 import re
@@ -40,6 +39,7 @@ from ogpo.envs.registry import get_task
 from ogpo.train.checkpoint import load_checkpoint, write_json_atomic
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
+from ogpo.train.rundir import hold_lock
 
 GRID_KEYS = ("tasks", "algos", "seeds", "preset", "set", "bc", "variants")
 RESERVED = {"train.task": "tasks", "train.algo": "algos", "train.seed": "seeds", "preset": "preset"}
@@ -670,21 +670,11 @@ LOCK_FILE = ".sweep.lock"
 
 @contextlib.contextmanager
 def sweep_lock(out: Path):
-    """Hold SWEEP_DIR/.sweep.lock for the whole sweep (an flock, which the OS releases however the process ends): a
-    second sweep on the same directory would rebuild BC starts and write run directories under the first one."""
+    """Hold SWEEP_DIR/.sweep.lock for the whole sweep: a second sweep on the same directory would rebuild BC starts
+    and write run directories under the first one."""
     out.mkdir(parents=True, exist_ok=True)
-    handle = open(out / LOCK_FILE, "a+")
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.seek(0)
-        holder = handle.read().strip() or "pid unknown"
-        handle.close()
-        raise OGPOError(f"another `ogpo sweep` ({holder}) is running on {out}; wait for it to end, or stop it (SIGTERM "
-                        f"checkpoints its runs), then run this command again") from None
-    handle.truncate(0)
-    handle.write(f"pid {os.getpid()}")
-    handle.flush()
+    handle = hold_lock(out / LOCK_FILE, f"another `ogpo sweep` ({{holder}}) is running on {out}; wait for it to end, "
+                       "or stop it (SIGTERM checkpoints its runs), then run this command again")
     try:
         yield
     finally:

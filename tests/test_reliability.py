@@ -304,3 +304,29 @@ def test_a_full_disk_while_writing_metrics_leaves_whole_rows_and_a_clear_error(t
         run.log("online", 100, {"eval/success_rate": 0.75})
     assert (tmp_path / "run" / "metrics.jsonl").read_bytes() == before and run.num_rows == 1
     run.close()
+
+
+def test_a_run_that_another_process_trains_is_refused_until_it_ends(tmp_path):
+    from ogpo.config import build_config
+    from ogpo.train.rundir import RunDir
+
+    cfg = build_config("cpu", task="toy-pointmaze")
+    holder = subprocess.Popen(  # a second process training in the run directory (it stays in RunDir until killed)
+        [sys.executable, "-c", "import sys, time; from ogpo.config import build_config; from ogpo.train.rundir import "
+         "RunDir; run = RunDir(sys.argv[1], build_config('cpu', task='toy-pointmaze')); print('in', flush=True); "
+         "time.sleep(600)", str(tmp_path / "run")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "in"
+        with pytest.raises(OGPOError, match=rf"another process \(pid {holder.pid}\) is training in .*run; wait"):
+            RunDir.open_existing(tmp_path / "run")  # a resume would truncate its metric rows
+        with pytest.raises(OGPOError, match=rf"pid {holder.pid}"):
+            RunDir(tmp_path / "run", cfg, resume=True)
+    finally:
+        holder.kill()
+        holder.wait()
+    run = RunDir.open_existing(tmp_path / "run")  # the OS released the lock with the process
+    again = RunDir.open_existing(tmp_path / "run")  # within one process a later RunDir takes the run over
+    run.close()
+    again.log("online", 0, {"eval/success_rate": 0.5})
+    again.close()
+    assert len(again.rows()) == 1

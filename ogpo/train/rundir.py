@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import errno
+import fcntl
 import json
 import math
 import os
@@ -14,6 +15,44 @@ from pathlib import Path
 from ogpo import OGPOError
 from ogpo.config import RunConfig
 from ogpo.train.checkpoint import write_json_atomic
+
+
+def hold_lock(path: Path, busy: str):
+    """An exclusive flock on `path` (the OS releases it however the process ends), holding this process's pid; the
+    open file, to close when done. Raises OGPOError with `busy`, formatted with the holder, if another holds it."""
+    handle = open(path, "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "pid unknown"
+        handle.close()
+        raise OGPOError(busy.format(holder=holder)) from None
+    handle.truncate(0)
+    handle.write(f"pid {os.getpid()}")
+    handle.flush()
+    return handle
+
+
+RUN_LOCK = ".run.lock"
+_RUN_LOCKS: dict[Path, object] = {}
+"""This process's run locks by run directory. A later RunDir of the same run in this process takes over the lock (an
+earlier one may linger in a traceback); the lock keeps other processes out."""
+
+
+def lock_run(path: Path):
+    key = path.resolve()
+    if key in _RUN_LOCKS:
+        _RUN_LOCKS.pop(key).close()
+    _RUN_LOCKS[key] = hold_lock(path / RUN_LOCK, f"another process ({{holder}}) is training in {path}; wait for it to "
+                                "end, or stop it (SIGTERM checkpoints it), then resume")
+    return _RUN_LOCKS[key]
+
+
+def unlock_run(path: Path, handle) -> None:
+    handle.close()
+    if _RUN_LOCKS.get(path.resolve()) is handle:
+        del _RUN_LOCKS[path.resolve()]
 
 
 def to_float(value) -> float:
@@ -29,9 +68,11 @@ class RunDir:
         self.path.mkdir(parents=True, exist_ok=True)
         self.checkpoints = self.path / "checkpoints"
         self.metrics_path = self.path / "metrics.jsonl"
+        if not resume and self.metrics_path.exists() and self.metrics_path.stat().st_size:
+            raise OGPOError(f"{self.path} already holds a run; pass --resume to continue it or choose a new --run-dir")
+        # Two processes on one run would interleave metric rows, and a resume truncates them under the other.
+        self._lock = lock_run(self.path)
         if not resume:
-            if self.metrics_path.exists() and self.metrics_path.stat().st_size:
-                raise OGPOError(f"{self.path} already holds a run; pass --resume to continue it or choose a new --run-dir")
             write_json_atomic(self.path / "config.json", cfg.to_dict())
         self.num_rows = self._count_rows()
         self._start = time.time()
@@ -112,6 +153,7 @@ class RunDir:
         if self._tracker is not None:
             self._tracker.finish()
             self._tracker = None
+        unlock_run(self.path, self._lock)  # releases the run for a later resume
 
 
 def append_whole(path: Path, data: bytes) -> None:
