@@ -10,7 +10,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from ogpo.analysis import count_clusters, critic_gradient, pca_embed, variance_split, visit_entropy
+from ogpo.analysis import (advantage_fidelity, count_clusters, critic_gradient, pca_embed, variance_split,
+                           visit_entropy)
 from ogpo.cli import main
 
 
@@ -59,6 +60,22 @@ def test_visit_entropy_is_zero_for_one_cell_and_one_for_uniform_coverage():
     assert visit_entropy(np.full((50, 2), 0.3), -1, 1) == 0.0
     grid = (np.stack(np.meshgrid(np.arange(16), np.arange(16)), -1).reshape(-1, 2) + 0.5) / 16 * 2 - 1
     assert math.isclose(visit_entropy(grid, -1, 1), 1.0)
+
+
+def test_advantage_fidelity_against_closed_forms():
+    # Two states, three candidates, two rollouts each; true returns per candidate are the rollout means.
+    returns = np.array([[[0.0, 2.0], [3.0, 3.0], [-3.0, -5.0]],   # means 1, 3, -4 (group mean 0)
+                        [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]])    # no true advantage anywhere
+    exact = advantage_fidelity(np.array([[10.0, 12.0, 5.0], [0.0, 1.0, 2.0]]), returns)  # state 0: q = true + 9
+    assert math.isclose(exact["corr_per_state"][0], 1.0) and exact["corr_per_state"][1] == 0.0
+    assert exact["informative_states"] == 1 and math.isclose(exact["corr_informative"], 1.0)
+    assert math.isclose(exact["best_of_g_gain"], (3.0 + 0.0) / 2) and math.isclose(exact["oracle_gain"], 1.5)
+    assert exact["sign_agreement"] == 1.0  # only state 0's candidates carry a sign
+    assert math.isclose(exact["mc_noise_std"], np.mean([np.sqrt(2) / np.sqrt(2), 0, np.sqrt(2) / np.sqrt(2)]) / 2)
+    assert math.isclose(exact["true_adv_std"], np.std([1.0, 3.0, -4.0]) / 2)
+    reversed_ = advantage_fidelity(-np.array([[1.0, 3.0, -4.0], [0.0, 0.0, 0.0]]), returns)
+    assert math.isclose(reversed_["corr_per_state"][0], -1.0) and reversed_["sign_agreement"] == 0.0
+    assert math.isclose(reversed_["best_of_g_gain"], (-4.0 + 0.0) / 2)
 
 
 def test_ogpo_analyze_compares_runs_end_to_end(tmp_path):
