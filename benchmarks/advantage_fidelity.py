@@ -229,7 +229,7 @@ def main() -> None:
         result = advantage_fidelity(q.numpy(), returns)
         corr = np.asarray(result["corr_per_state"])
         result["corr_ci95"] = t_interval(corr)[1]
-        result["corr_informative_ci95"] = t_interval(corr[returns.mean(2).std(1) > 0])[1]
+        result["corr_informative_ci95"] = t_interval(corr[np.asarray(result["informative_per_state"])])[1]
         result["discount"], result["mc_return_mean"] = critic_cfg.critic.discount, float(returns.mean())
         return result
 

@@ -93,13 +93,14 @@ def visit_entropy(positions: np.ndarray, low: float, high: float, cells: int = 1
     return float(-(p * np.log(p)).sum() / math.log(cells * cells))
 
 
-def advantage_fidelity(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
+def advantage_fidelity(q: np.ndarray, returns: np.ndarray) -> dict:
     """How well critic advantages match true ones, from critic values q [S, G] of G candidate chunks at S states and
     their Monte-Carlo returns [S, G, R] (R rollouts each, the same policy after the chunk).
 
     Per state, both are centred on the group mean, as OGPO's advantages are. Returned (means over states):
     `corr` (Pearson of the two advantages; states where either is constant count 0), `corr_informative` (the same
-    over the `informative_states`, those whose candidates' true returns differ at all), `sign_agreement`,
+    over the `informative_states`, those whose candidates' true returns differ at all; `informative_per_state` marks
+    them), `sign_agreement`,
     `true_adv_std` (spread of the true advantages), `mc_noise_std` (standard error of one candidate's mean return,
     which inflates `true_adv_std` and attenuates `corr`), `best_of_g_gain` (true return of the critic's argmax over
     the group mean) and `oracle_gain` (the best true return over the group mean, biased upward by the same noise).
@@ -114,6 +115,7 @@ def advantage_fidelity(q: np.ndarray, returns: np.ndarray) -> dict[str, float]:
     noise = returns.std(2, ddof=1) / np.sqrt(returns.shape[2]) if returns.shape[2] > 1 else np.zeros_like(true)
     informative = true_adv.std(1) > 0
     return {"corr": float(corr.mean()), "corr_per_state": corr.tolist(), "informative_states": int(informative.sum()),
+            "informative_per_state": informative.tolist(),
             "corr_informative": float(corr[informative].mean()) if informative.any() else 0.0,
             "sign_agreement": float(agree.sum() / max((true_adv != 0).sum(), 1)),
             "true_adv_std": float(true_adv.std(1).mean()), "critic_adv_std": float(critic_adv.std(1).mean()),

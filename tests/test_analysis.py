@@ -68,7 +68,7 @@ def test_advantage_fidelity_against_closed_forms():
                         [[1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]])    # no true advantage anywhere
     exact = advantage_fidelity(np.array([[10.0, 12.0, 5.0], [0.0, 1.0, 2.0]]), returns)  # state 0: q = true + 9
     assert math.isclose(exact["corr_per_state"][0], 1.0) and exact["corr_per_state"][1] == 0.0
-    assert exact["informative_states"] == 1 and math.isclose(exact["corr_informative"], 1.0)
+    assert exact["informative_per_state"] == [True, False] and math.isclose(exact["corr_informative"], 1.0)
     assert math.isclose(exact["best_of_g_gain"], (3.0 + 0.0) / 2) and math.isclose(exact["oracle_gain"], 1.5)
     assert exact["sign_agreement"] == 1.0  # only state 0's candidates carry a sign
     assert math.isclose(exact["mc_noise_std"], np.mean([np.sqrt(2) / np.sqrt(2), 0, np.sqrt(2) / np.sqrt(2)]) / 2)
