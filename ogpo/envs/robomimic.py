@@ -244,11 +244,13 @@ _ALGO_DEFAULTS = {
 _SUCCESS_BONUS = {"train.success_bonus": 5.0}  # the authors' robomimic wrapper: `reward - 1`, then `+ 5.0` on success
 _LONG_HORIZON = {"policy.horizon": 8, "critic.discount": 0.999}
 _DEEP = {"policy.num_layers": 5, "critic.num_layers": 5, "train.warmup_env_steps": 40_000}
-# Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps; lift's BC
-# success also jumps by 0.4 within 100 steps, hence the frequent checks.
-_CPU_BC_CHECKS = {"pretrain.eval_every": 100, "pretrain.eval_episodes": 25}
+# Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps. Lift's BC
+# success jumps by 0.4 within 100 steps, hence its frequent checks; the other tasks need thousands of BC steps
+# (can: about 5k), where a check every 100 steps cost more simulation than the whole fine-tuning budget. An
+# overshoot past the ceiling still rolls back and halves the interval (train/pretrain.py).
+_CPU_BC_CHECKS = {"pretrain.eval_every": 500, "pretrain.eval_episodes": 25}
 _TASK_DEFAULTS = {
-    "lift": {}, "can": {}, "square": {},
+    "lift": {"cpu": {"pretrain.eval_every": 100}}, "can": {}, "square": {},
     "tool_hang": {"paper": {**_LONG_HORIZON, **_DEEP}, "cpu": _LONG_HORIZON},
     "transport": {"paper": {**_LONG_HORIZON, **_DEEP, "pretrain.max_steps": 1_000_000, "train.env_steps": 3_000_000},
                   "cpu": _LONG_HORIZON},
