@@ -182,6 +182,8 @@ class TrainConfig:
     """Environment steps between evaluations."""
     eval_episodes: int = 64
     """Episodes per evaluation."""
+    endpoint_eval_episodes: int = 0
+    """Episodes of the evaluations at env step 0 and at the end of the budget, the start and final figures (0: train.eval_episodes); the others' seeds are a subset of theirs."""
     eval_envs: int = 32
     """Parallel environments used by evaluation."""
     env_workers: int = -1
@@ -200,6 +202,8 @@ class TrainConfig:
     """Network OGPO's evaluation samples: online (the actor being trained, authors) or ema (the target that acts)."""
     eval_acting: bool = True
     """Also evaluate the rollout acting rule (best-of-N SDE under the critic) as eval_acting/* metrics (authors)."""
+    eval_acting_every: int = 0
+    """Env steps between evaluations of the acting rule, at the next evaluation (0: at every one, authors); the start and the final evaluation always include it."""
     success_bonus: float = 0.0
     """Reward added on a step that reaches success and ends the episode, online and in demos (authors' robomimic: 5)."""
     checkpoint_every: int = 50_000
@@ -215,7 +219,7 @@ class TrainConfig:
     wandb: str = ""
     """Also log to this Weights & Biases project (empty: off); offline without credentials (`wandb sync` later)."""
     compile: str = "none"
-    """none (eager); inductor: torch.compile the networks and each update's losses as whole graphs; cudagraphs: the networks with CUDA graphs (CUDA only)."""
+    """none (eager); inductor: torch.compile the networks and each update's losses as whole graphs; cudagraphs: the networks with CUDA graphs (CUDA only); auto: inductor on CPU for runs of at least 20,000 env steps (compiling takes about a minute), else none."""
 
 
 # Settings of the methods OGPO is compared with (REFERENCE.md section 4 gives their public code's defaults).
@@ -436,6 +440,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "train.num_envs": 8, "train.env_steps": 40_000, "train.warmup_env_steps": 2_000, "train.utd": 0.25,
         "train.actor_update_every": 1, "train.buffer_capacity": 200_000, "train.eval_every": 5_000,
         "train.eval_episodes": 25, "train.eval_envs": 10, "train.checkpoint_every": 10_000, "train.log_every": 500,
+        "train.compile": "auto",
         "policy.hidden_dim": 256, "policy.num_layers": 3, "policy.denoising_steps": 5,
         "critic.hidden_dim": 256, "critic.num_layers": 3, "critic.num_critics": 5,
         "actor.num_states": 64, "actor.group_size": 8, "actor.lr": 1e-4, "actor.lr_warmup": 200,
@@ -502,7 +507,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
     "train.eval_policy": ("online", "ema"), "train.precision": ("fp32", "bf16", "auto"),
     "actor.advantage": ("vanilla", "conservative"),
-    "train.compile": ("none", "inductor", "cudagraphs"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
+    "train.compile": ("none", "inductor", "cudagraphs", "auto"), "actor.extraction": ("ppo", "best_of_n"), "preset": tuple(PRESETS),
     "awr.variant": ("symmetric", "asymmetric", "positive"), "awr.sample_mode": ("ode", "sde"),
     "fpo.sample_mode": ("ode", "sde"), "bptt.mode": ("ode", "sde"), "bptt.critic": ("online", "target"),
     "dsrl.variant": ("noise", "na"), "dsrl.chunk_reward": ("max", "sum"), "dsrl.eval_noise": ("sample", "mode"),

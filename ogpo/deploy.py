@@ -107,7 +107,7 @@ def build_networks(cfg: RunConfig, task_meta: dict, kind: str | None,
     policy = task_policy(task, cfg.policy).to(device)
     if kind == "bc":
         return nn.ModuleDict({"policy": policy}), None
-    algo = make_algorithm(policy, cfg, device)
+    algo = make_algorithm(policy, cfg, device, training=False)
     return nn.ModuleDict(algo.modules()), algo
 
 

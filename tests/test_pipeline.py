@@ -123,6 +123,39 @@ def test_resume_equals_uninterrupted_run(tmp_path, pointmaze_bc):
     assert torch.equal(a["buffer"]["obs"], b["buffer"]["obs"])
 
 
+def test_the_budget_is_exact_the_acting_rule_keeps_its_cadence_and_the_time_split_adds_up(tmp_path, pointmaze_bc):
+    cfg, bc = pointmaze_bc
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides={
+        **POINTMAZE_SMALL, "train.env_steps": 800, "train.checkpoint_every": 400, "train.eval_every": 200,
+        "train.eval_acting_every": 400, "train.endpoint_eval_episodes": 12})
+    summary = finetune(cfg, tmp_path, init_checkpoint=bc, progress=False)
+    # Before, the envs drained to episode ends at the budget too: this run took 1,384 env steps.
+    assert summary["env_steps"] == 800
+    meta, _ = load_checkpoint(tmp_path)
+    assert meta["loop"]["env_steps"] == 800 and meta["loop"]["complete"]
+    rows = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert max(r["env_steps"] for r in rows) == 800
+    online = [r["env_steps"] for r in rows if "eval/success_rate" in r]
+    acting = [r["env_steps"] for r in rows if "eval_acting/success_rate" in r]
+    assert len(online) == 5 and online[0] == 0 and online[-1] == 800  # evaluations fall at chunk ends
+    # the acting rule: at the start, at the first evaluation 400 steps after it, and at the final one
+    assert acting == [0, next(s for s in online if s >= 400), 800]
+    episodes = [r["eval/episodes"] for r in rows if "eval/success_rate" in r]
+    assert episodes == [12, 8, 8, 8, 12]  # the start and the final figure on more episodes
+    split = summary["timing"]
+    top = {phase: s for phase, s in split.items() if "/" not in phase and phase != "wall"}
+    assert {"setup", "act", "sim", "replay", "update", "eval", "checkpoint", "log", "other"} <= set(top)
+    assert all(s >= 0 for s in top.values()) and sum(top.values()) == pytest.approx(split["wall"], rel=1e-6)
+    parts = ("update/critic", "update/critic_success", "update/actor")
+    assert sum(split.get(p, 0.0) for p in parts) <= split["update"] and split["update/critic"] > 0
+    assert split["update/actor"] > 0
+    assert split["eval/online/sim"] + split["eval/online/policy"] + split["eval/acting/sim"] <= split["eval"]
+    # the intermediate checkpoint at 400 drained: its steps and the slots of envs that idled are counted
+    assert summary["draining"]["env_steps"] > 0
+    windows = [r for r in rows if "time/env_steps_per_s" in r]
+    assert windows and all(0 <= r["time/sim_fraction"] <= 1 for r in windows)
+
+
 def test_run_directory_is_self_describing(tmp_path, pointmaze_bc):
     cfg, bc = pointmaze_bc
     finetune(cfg, tmp_path, init_checkpoint=bc, progress=False)

@@ -4,7 +4,7 @@ from dataclasses import dataclass
 
 from ogpo import OGPOError
 from ogpo.algos.awr import AWR
-from ogpo.algos.base import Algorithm, NonFiniteLossError, compile_networks
+from ogpo.algos.base import Algorithm, NonFiniteLossError, compile_networks, resolve_compile
 from ogpo.algos.bptt import BPTT
 from ogpo.algos.calql import CalQL
 from ogpo.algos.dppo import DPPO
@@ -65,7 +65,8 @@ def pretrains_critic_offline(cfg: RunConfig) -> bool:
     return cls.offline_critic_pretraining and cls.configured_critic_pretrain_steps(cfg) != 0
 
 
-def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu") -> Algorithm:
+def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu", training: bool = True) -> Algorithm:
+    """The method of `cfg` around `policy`; `training` False (evaluation, export) leaves it uncompiled."""
     name, kind = cfg.train.algo, cfg.policy.kind
     if name not in ALGORITHMS:
         raise OGPOError(f"unknown algorithm {name!r}; choose one of {', '.join(ALGORITHMS)} (see `ogpo algos`)")
@@ -74,7 +75,8 @@ def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: str = "cpu"
     algo = ALGORITHMS[name].cls(policy, cfg, device)
     for module in algo.modules().values():
         set_hidden_precision(module, cfg.train.precision, algo.device)
-    compile_networks(algo, cfg.train.compile)
+    if training:
+        compile_networks(algo, resolve_compile(cfg.train.compile, cfg.train.env_steps, algo.device))
     return algo
 
 

@@ -17,6 +17,7 @@ from ogpo.critics import CriticEnsemble, critic_loss, ema_update, pick, random_h
 from ogpo.encoders import augment_frames
 from ogpo.policies import GenerativePolicy
 from ogpo.policies.base import ConditionalMLP
+from ogpo.train.timing import PhaseTimer
 
 if TYPE_CHECKING:
     from ogpo.envs.vector import ChunkSteps
@@ -41,6 +42,18 @@ def warmup_cosine(step: int, warmup: int, decay: int, peak: float, end: float) -
         return peak * (step + 1) / warmup
     progress = min(1.0, (step - warmup) / max(decay, 1))
     return end + 0.5 * (peak - end) * (1 + math.cos(math.pi * progress))
+
+
+COMPILE_MIN_ENV_STEPS = 20_000
+"""`train.compile auto` compiles CPU runs of at least this many env steps: inductor takes about a minute per run (and
+per resume) here, and the compiled learner saves 8-10 ms per env step at the cpu preset (benchmarks/whole_loop.py)."""
+
+
+def resolve_compile(how: str, env_steps: int, device: torch.device) -> str:
+    """`train.compile` as run: auto is inductor on CPU for runs of at least COMPILE_MIN_ENV_STEPS env steps, else none."""
+    if how != "auto":
+        return how
+    return "inductor" if device.type == "cpu" and env_steps >= COMPILE_MIN_ENV_STEPS else "none"
 
 
 def compile_networks(algo: "Algorithm", how: str) -> None:
@@ -126,6 +139,9 @@ class Algorithm:
         self.actor_opt = torch.optim.AdamW(self.policy.parameters(), lr=cfg.actor.lr, weight_decay=0.0, fused=True)
         self.critic_updates = 0
         self.actor_updates = 0
+        self.timer = PhaseTimer()
+        """Seconds of the update's parts (`update/critic`, `update/critic_success`, `update/actor`); the online
+        loop times its own phases on the same timer (`train/timing.py`)."""
 
     @torch.no_grad()
     def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
@@ -217,9 +233,11 @@ class Algorithm:
         """One TD step on `sample_critic_batch`; with `critic.success_batch` extra, a second full TD step on a
         success-buffer batch once it is ready (the authors' use_success_buffer_q; only the first is logged)."""
         c = self.cfg.critic
-        metrics = self.td_step(self.sample_critic_batch(replay))
+        with self.timer("update/critic"):
+            metrics = self.td_step(self.sample_critic_batch(replay))
         if self.critic_uses_success(replay, "extra"):
-            self.td_step(replay.sample(c.batch_size, self.policy.horizon, c.discount, successful_only=True))
+            with self.timer("update/critic_success"):
+                self.td_step(replay.sample(c.batch_size, self.policy.horizon, c.discount, successful_only=True))
         self.critic_updates += 1
         return metrics
 
@@ -271,7 +289,8 @@ class Algorithm:
         with_actor = since_warmup >= 0 and since_warmup % self.cfg.train.actor_update_every == 0
         metrics = self.update_critic(replay)
         if with_actor:
-            metrics.update(self.update_actor(replay))
+            with self.timer("update/actor"):
+                metrics.update(self.update_actor(replay))
         return metrics
 
     def modules(self) -> dict[str, torch.nn.Module]:

@@ -391,8 +391,10 @@ class VecEnv:
             out.faulted.append(i)
         self._count(fault)
 
-    def step_chunk(self, actions: np.ndarray) -> ChunkSteps:
-        """Execute `actions: [n, H, A]` (env units) open-loop in every running env."""
+    def step_chunk(self, actions: np.ndarray, max_steps: int | None = None) -> ChunkSteps:
+        """Execute `actions: [n, H, A]` (env units) open-loop in every running env; with `max_steps`, at most that
+        many env steps in all: the running envs in index order take their whole chunks while the allowance lasts,
+        the next one takes the rest, and those after it do not step (they stay mid-episode)."""
         n, horizon, _ = actions.shape
         obs_dim = self.task.obs_dim
         out = ChunkSteps(
@@ -406,8 +408,11 @@ class VecEnv:
             out.next_images = np.zeros((horizon, *self.frames.shape), np.uint8)
         running = np.flatnonzero(self.running)
         limit = self.task.max_episode_steps
-        results = self._run({int(i): ("chunk", actions[i], int(limit - self._elapsed[i]), int(i) in self._frames)
-                             for i in running})
+        allowance = np.full(len(running), horizon)
+        if max_steps is not None:  # whole chunks first: an env's steps_left caps it below its allowance anyway
+            allowance = np.clip(max_steps - horizon * np.arange(len(running)), 0, horizon)
+        results = self._run({int(i): ("chunk", actions[i], int(min(limit - self._elapsed[i], allow)), int(i) in self._frames)
+                             for i, allow in zip(running, allowance) if allow > 0})
         ended, faulted = [], self._end_lost(out)
         for i, (steps, fault) in results.items():
             h = len(steps or ())

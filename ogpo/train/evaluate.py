@@ -24,6 +24,7 @@ from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import GenerativePolicy, task_policy
 from ogpo.train.checkpoint import load_checkpoint
+from ogpo.train.timing import PhaseTimer
 from ogpo.video import VideoRequest
 
 
@@ -60,11 +61,14 @@ class ValueProbe:
 @torch.no_grad()
 def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Normalizer, episodes: int, num_envs: int,
              seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None,
-             probe: ValueProbe | None = None, video: VideoRequest | None = None) -> dict[str, float]:
+             probe: ValueProbe | None = None, video: VideoRequest | None = None, timer: PhaseTimer | None = None,
+             phase: str = "eval") -> dict[str, float]:
     """`policy` is anything with `sample(obs, mode, generator)` and `horizon`: a GCP, or an Algorithm that acts
     with more than its GCP. Pass `envs` (from `make_eval_envs`) to reuse simulators; they are reset to the same
     seeds. With `probe`, every executed chunk is also scored for the Q-vs-Monte-Carlo diagnostic; with `video`
-    (and render envs), the first episodes are filmed."""
+    (and render envs), the first episodes are filmed. With `timer`, the seconds spent simulating and sampling
+    (with the probe's scoring) add to its `<phase>/sim` and `<phase>/policy`."""
+    timer = timer or PhaseTimer()
     owned = envs is None
     envs = envs or make_eval_envs(task, episodes, num_envs, seed, render=video is not None)
     num_envs = envs.num_envs
@@ -80,19 +84,21 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
     rewards: list[list[float]] = [[] for _ in range(num_envs)]
     while not envs.all_idle:
         running = np.flatnonzero(envs.running)
-        obs = normalizer.obs(envs.obs[running], device)
-        if envs.frames is None:
-            frames = None
-            chunks = policy.sample(obs, mode, generator)
-        else:  # image tasks: each observation's camera frames too
-            frames = torch.as_tensor(envs.frames[running], device=device)
-            chunks = policy.sample(obs, mode, generator, frames=frames)
-        if probe is not None:
-            for env, q in zip(running, probe.q(obs, chunks, frames).tolist()):
-                decisions[env].append((q, len(rewards[env])))
-        actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
-        actions[running] = normalizer.actions_to_env(chunks)
-        chunk = envs.step_chunk(actions)
+        with timer(f"{phase}/policy"):
+            obs = normalizer.obs(envs.obs[running], device)
+            if envs.frames is None:
+                frames = None
+                chunks = policy.sample(obs, mode, generator)
+            else:  # image tasks: each observation's camera frames too
+                frames = torch.as_tensor(envs.frames[running], device=device)
+                chunks = policy.sample(obs, mode, generator, frames=frames)
+            if probe is not None:
+                for env, q in zip(running, probe.q(obs, chunks, frames).tolist()):
+                    decisions[env].append((q, len(rewards[env])))
+            actions = np.zeros((num_envs, policy.horizon, task.act_dim), np.float32)
+            actions[running] = normalizer.actions_to_env(chunks)
+        with timer(f"{phase}/sim"):
+            chunk = envs.step_chunk(actions)
         records += chunk.finished
         if probe is None:
             continue
@@ -140,7 +146,7 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
     policy = task_policy(task, cfg.policy).to(device)
     normalizer = Normalizer.from_dict(meta["normalizer"])
     if acting == "algorithm":  # the method acts with more than its policy (best-of-N under Q, noise/edit policies)
-        algo = make_algorithm(policy, cfg, device)
+        algo = make_algorithm(policy, cfg, device, training=False)
         _, states = load_checkpoint(path, groups=tuple(algo.modules()))
         for name, module in algo.modules().items():
             module.load_state_dict(states[name])

@@ -7,12 +7,13 @@ Checkpoints are taken when every training env sits at an episode boundary: at th
 stop starting new episodes, finish their current ones (their steps still count and still train), and the
 checkpoint is written once all are idle. The environments then hold no state that the checkpoint lacks, so a
 resumed run continues exactly as an uninterrupted one (same env seeds, RNG, buffer, optimisers, metric rows).
+The budget is exact: the last chunk stops at `train.env_steps`, mid-episode where it falls, and the final
+evaluation and checkpoint follow (a finished run is not resumed, so it needs no episode boundary).
 """
 
 from __future__ import annotations
 
 import sys
-import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -35,6 +36,7 @@ from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs
 from ogpo.critics import aggregate
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
+from ogpo.train.timing import shares
 from ogpo.utils import StopSignals, rng_state, seed_everything, set_rng_state, task_metadata
 from ogpo.video import VideoRequest, prepare_rendering
 
@@ -50,6 +52,7 @@ class LoopState:
     time_s: float = 0.0
     last_eval_steps: int = -1
     next_video: int = 0
+    next_acting_eval: int = 0
     complete: bool = False
     window: dict = field(default_factory=lambda: {"episodes": 0, "successes": 0, "return": 0.0})
 
@@ -151,7 +154,9 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         demos.check_matches(task.obs_dim, task.act_dim, task.name)
     if t.video_every > 0:
         prepare_rendering(task)  # before this process imports the simulator and before env workers spawn
-    envs = VecEnv(task, t.num_envs, t.seed, t.env_workers, t.env_fault_limit, t.env_fault_window)
+    timer = algo.timer  # where the wall time goes (train/timing.py)
+    with timer("setup"):
+        envs = VecEnv(task, t.num_envs, t.seed, t.env_workers, t.env_fault_limit, t.env_fault_window)
     state = LoopState(next_eval=0, next_checkpoint=t.checkpoint_every, next_log=t.log_every)
     if resume:
         algo.load_state_dict({**states["algo"], **{k: states[k] for k in algo.modules()}})
@@ -173,10 +178,11 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                  "init_checkpoint": meta.get("init_checkpoint") if resume else str(Path(init_checkpoint).resolve()),
                  "acting_policy": acting_policy_name(algo)}
 
-    eval_envs = make_eval_envs(task, t.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers, t.env_fault_limit,
-                               t.env_fault_window, render=t.video_every > 0)
+    with timer("setup"):
+        eval_envs = make_eval_envs(task, max(t.eval_episodes, t.endpoint_eval_episodes), t.eval_envs, t.seed + 1,
+                                   t.env_workers, t.env_fault_limit, t.env_fault_window, render=t.video_every > 0)
 
-    def run_eval() -> dict:
+    def run_eval(final: bool = False) -> dict:
         probe = None
         if hasattr(algo, "critic") and algo.scores_action_chunks:  # Q vs Monte Carlo (DPPO has no Q; DSRL's is Q(s, w))
             how = cfg.critic.target_aggregation
@@ -187,12 +193,17 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             video = VideoRequest(run.path / "videos" / str(state.env_steps), t.video_episodes,
                                  (run.writer, "video/eval", state.env_steps))
             state.next_video = state.env_steps + t.video_every
-        result = evaluate(task, algo.evaluation_policy(), normalizer, t.eval_episodes, t.eval_envs, t.seed + 1,
-                          t.eval_mode, device, eval_envs, probe, video)
+        endpoint = final or state.env_steps == 0
+        episodes = t.endpoint_eval_episodes if endpoint and t.endpoint_eval_episodes > 0 else t.eval_episodes
+        result = evaluate(task, algo.evaluation_policy(), normalizer, episodes, t.eval_envs, t.seed + 1,
+                          t.eval_mode, device, eval_envs, probe, video, timer, "eval/online")
         if probe is not None:
             write_q_vs_mc(run.path, state.env_steps, probe.pairs)
-        if t.eval_acting and algo.evaluation_policy() is not algo:  # the rollout rule itself (e.g. best-of-N)
-            acting = evaluate(task, algo, normalizer, t.eval_episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs)
+        if (t.eval_acting and algo.evaluation_policy() is not algo  # the rollout rule itself (e.g. best-of-N)
+                and (final or state.env_steps >= state.next_acting_eval)):
+            state.next_acting_eval = state.env_steps + t.eval_acting_every
+            acting = evaluate(task, algo, normalizer, episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs,
+                              timer=timer, phase="eval/acting")
             result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()})
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
@@ -211,18 +222,19 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     # every `actor_update_every` updates, DPPO's once per rollout), so each is averaged over its own reports.
     sums: dict[str, torch.Tensor] = defaultdict(float)
     counts: dict[str, int] = defaultdict(int)
-    # Where the wall time of a log window goes (simulator, learner updates), for speed diagnosis.
-    timing = {"start": time.perf_counter(), "steps": 0, "sim": 0.0, "update": 0.0}
+    # Each log window's share of the wall time per phase, beside the process's totals on `timer`.
+    window = {"split": timer.split(), "steps": 0}
 
     def log_train() -> None:
         nonlocal sums, counts
         w = state.window
         values = {k: v / counts[k] for k, v in sums.items()}
-        wall = time.perf_counter() - timing["start"]
-        if timing["steps"] and wall > 0:
-            values.update({"time/env_steps_per_s": timing["steps"] / wall, "time/sim_fraction": timing["sim"] / wall,
-                           "time/update_fraction": timing["update"] / wall})
-        timing.update(start=time.perf_counter(), steps=0, sim=0.0, update=0.0)
+        now = timer.split()
+        spent = {phase: s - window["split"].get(phase, 0.0) for phase, s in now.items() if "/" not in phase}
+        if window["steps"] and spent["wall"] > 0:
+            values["time/env_steps_per_s"] = window["steps"] / spent["wall"]
+            values.update({f"time/{phase}_fraction": f for phase, f in shares(spent).items()})
+        window.update(split=now, steps=0)
         if w["episodes"]:
             values.update({"train/success_rate": w["successes"] / w["episodes"], "train/return": w["return"] / w["episodes"]})
         values.update({"train/episodes": state.episodes, "train/updates": algo.critic_updates,
@@ -235,26 +247,28 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
         if offline_critic:  # a resumed run's checkpoint already holds the pretrained critic
             steps = init_meta.get("bc_steps") if algo.critic_pretrain_steps < 0 else None  # as long as its BC (QC)
             pretrain_critic(algo, demos, normalizer, run, steps=steps, progress=progress)
-        run_eval()  # the BC start, at env step 0
+        with timer("eval"):
+            run_eval()  # the BC start, at env step 0
         state.next_eval = t.eval_every
     obs_running = envs.start()
     bar = tqdm(total=t.env_steps, initial=min(state.env_steps, t.env_steps), desc=f"{t.algo} {task.name}",
                disable=not progress, mininterval=2, unit="step")
     draining = False
+    drain = {"env_steps": 0, "idle_env_steps": 0}  # steps taken while draining, and the slots idle envs left
     stop = StopSignals()
     try:
         stop.__enter__()
-        while not state.complete and (state.env_steps < t.env_steps or draining):
+        while not state.complete and state.env_steps < t.env_steps:
             if stop.requested and not draining:  # SIGTERM / SIGINT: checkpoint at the next episode boundaries
                 envs.drain()
                 draining = True
             if draining and envs.all_idle:
-                if state.env_steps >= t.env_steps and not stop.requested:
-                    break  # the final checkpoint follows the final evaluation below
-                log_train()
+                with timer("log"):
+                    log_train()
                 if not stop.requested:  # the checkpoint records the cadence it resumes with
                     state.next_checkpoint += t.checkpoint_every
-                checkpoint()
+                with timer("checkpoint"):
+                    checkpoint()
                 if stop.requested:
                     raise Interrupted(
                         f"stopped by {stop.requested} at env step {state.env_steps}; checkpoint written: "
@@ -264,17 +278,21 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 if stop_after_env_steps is not None and state.env_steps >= stop_after_env_steps:
                     return {"interrupted_at": state.env_steps}
                 continue
-            with torch.no_grad():
+            with timer("act"), torch.no_grad():
                 obs = normalizer.obs(obs_running, device)
                 chunks = (algo.act(obs, "sde") if envs.frames is None else
                           algo.act(obs, "sde", frames=torch.as_tensor(envs.frames, device=device)))
-            tick = time.perf_counter()
-            chunk = envs.step_chunk(normalizer.actions_to_env(chunks))
-            timing["sim"] += time.perf_counter() - tick
-            add_chunk(replay, chunk, normalizer, device, t.success_bonus)
-            algo.observe(chunk, replay)
+                actions = normalizer.actions_to_env(chunks)
+            if draining:  # env steps the idle envs of a draining loop do not take
+                drain["idle_env_steps"] += int((~envs.running).sum()) * algo.horizon
+            with timer("sim"):  # never past the budget: the last chunk stops at exactly train.env_steps
+                chunk = envs.step_chunk(actions, max_steps=t.env_steps - state.env_steps)
+            with timer("replay"):
+                add_chunk(replay, chunk, normalizer, device, t.success_bonus)
+                algo.observe(chunk, replay)
             steps = chunk.num_steps
-            timing["steps"] += steps
+            window["steps"] += steps
+            drain["env_steps"] += steps if draining else 0
             state.env_steps += steps
             bar.update(steps)
             for record in chunk.finished:
@@ -284,30 +302,34 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 state.window["return"] += record.ret
             if state.env_steps >= t.warmup_env_steps:
                 state.update_credit += steps * t.utd
-                tick = time.perf_counter()
-                while state.update_credit >= 1:
-                    state.update_credit -= 1
-                    metrics = algo.update(replay)
-                    for k, v in metrics.items():
-                        sums[k] = sums[k] + v
-                        counts[k] += 1
-                timing["update"] += time.perf_counter() - tick
+                with timer("update"):
+                    while state.update_credit >= 1:
+                        state.update_credit -= 1
+                        metrics = algo.update(replay)
+                        for k, v in metrics.items():
+                            sums[k] = sums[k] + v
+                            counts[k] += 1
             if state.env_steps >= state.next_log:
-                log_train()
+                with timer("log"):
+                    log_train()
                 state.next_log += t.log_every
             if state.env_steps >= state.next_eval:
-                row = run_eval()
+                with timer("eval"):
+                    row = run_eval(final=state.env_steps >= t.env_steps)
                 state.next_eval += t.eval_every
                 bar.set_postfix(success=f"{row['eval/success_rate']:.2f}")
-            if not draining and (state.env_steps >= state.next_checkpoint or state.env_steps >= t.env_steps):
+            if not draining and state.next_checkpoint <= state.env_steps < t.env_steps:
                 envs.drain()
                 draining = True
         if not state.complete:
             if state.last_eval_steps < t.env_steps:  # unless the cadence already evaluated past the budget
-                run_eval()
-            log_train()
+                with timer("eval"):
+                    run_eval(final=True)
+            with timer("log"):
+                log_train()
             state.complete = True
-            checkpoint()
+            with timer("checkpoint"):
+                checkpoint()
     except NonFiniteLossError as err:
         latest = run.checkpoints / "latest"
         where = f"last checkpoint: {run.checkpoints / latest.read_text()}" if latest.exists() else "no checkpoint yet"
@@ -326,4 +348,5 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     evals = [r for r in rows_all if "eval/success_rate" in r and r["phase"] == "online"]
     return {"env_steps": state.env_steps, "start_success": evals[0]["eval/success_rate"],
             "final_success": evals[-1]["eval/success_rate"], "eval_episodes": evals[-1]["eval/episodes"],
-            "checkpoint": str(run.checkpoints / str(state.env_steps)), "updates": algo.critic_updates}
+            "checkpoint": str(run.checkpoints / str(state.env_steps)), "updates": algo.critic_updates,
+            "timing": timer.split(), "draining": dict(drain)}
