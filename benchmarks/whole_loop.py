@@ -126,10 +126,11 @@ def figures(summary: dict, budget: int) -> dict:
     rows = [r for r in summary["rows"] if r["phase"] == "online"]
     # Steady costs per step, from the windows after the first one past the warm-up (which compiles the losses).
     steady = steady_seconds_per_step(rows, warmup + train["log_every"])
-    update_per_step = steady.pop("update") * steps / max(1, steps - warmup)  # updates run after the warm-up only
+    update_per_step = steady.pop("update")  # these windows are past the warm-up: every step updates
     per_step = sum(steady.values())
     one_off = max(0.0, split.get("update", 0.0) - update_per_step * (steps - warmup))  # compilation, first updates
-    # Evaluation cost per episode of each rule (the run's evaluations are its endpoints, on endpoint episodes).
+    # Evaluation cost per episode of each rule, from the final evaluation where rows time each evaluation (the
+    # first one also compiles the networks under train.compile, a one-off), else from all of the run's.
     online_episodes = sum(r["eval/episodes"] for r in rows if "eval/success_rate" in r)
     acting_episodes = sum(r["eval_acting/episodes"] for r in rows if "eval_acting/success_rate" in r)
     eval_online = sum(v for k, v in split.items() if k.startswith("eval/online/"))
@@ -138,6 +139,14 @@ def figures(summary: dict, budget: int) -> dict:
     share = online_episodes / (online_episodes + acting_episodes)
     per_online = (eval_online + eval_rest * share) / online_episodes
     per_acting = (eval_acting + eval_rest * (1 - share)) / acting_episodes if acting_episodes else 0.0
+    final = next((r for r in reversed(rows) if "time/eval_online_s" in r), None)
+    if final is not None:
+        compiled_once = eval_online + eval_acting - final["time/eval_online_s"] - final.get("time/eval_acting_s", 0.0)
+        per_online = final["time/eval_online_s"] / final["eval/episodes"]
+        if "time/eval_acting_s" in final:
+            per_acting = final["time/eval_acting_s"] / final["eval_acting/episodes"]
+        one_off += max(0.0, compiled_once - per_online * (online_episodes - final["eval/episodes"])
+                       - per_acting * (acting_episodes - final.get("eval_acting/episodes", 0)))
     setup = split.get("setup", 0.0) + one_off
     acting_every = train.get("eval_acting_every", 0) or train["eval_every"]
     n_online = evaluations(budget, train["eval_every"])

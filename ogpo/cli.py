@@ -1,4 +1,4 @@
-"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, export, demo, report, sweep."""
+"""`ogpo` command line: tasks, algos, demos, pretrain, finetune, eval, config, export, demo, report, analyze, sweep."""
 
 from __future__ import annotations
 
@@ -11,6 +11,17 @@ from pathlib import Path
 from ogpo import Interrupted, OGPOError
 
 
+def positive_int(text: str) -> int:
+    """argparse type: an integer of at least 1, or a one-line error naming the allowed range."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number of at least 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def _named_in_argv(argv: list[str], *flags: str) -> str | None:
     """The value given to any of `flags` in `argv` (`--flag V` or `--flag=V`)."""
     for i, arg in enumerate(argv):
@@ -21,7 +32,7 @@ def _named_in_argv(argv: list[str], *flags: str) -> str | None:
 
 
 def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain"),
-                   argv: list[str] = ()) -> None:
+                   argv: list[str] = (), notes: dict[str, str] | None = None) -> None:
     from ogpo.config import PRESETS, add_config_arguments
 
     parser.add_argument("--preset", default="cpu", choices=sorted(PRESETS),
@@ -29,7 +40,7 @@ def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy",
     parser.add_argument("--config", metavar="FILE",
                         help="TOML of [section] tables (as `ogpo config` prints); flags given on the command line win")
     add_config_arguments(parser, sections, _named_in_argv(argv, "--task", "--train.task"),
-                         _named_in_argv(argv, "--algo", "--train.algo"))
+                         _named_in_argv(argv, "--algo", "--train.algo"), notes)
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -131,7 +142,7 @@ def cmd_eval(args) -> dict:
         torch.set_num_threads(args.threads)
     result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device,
                       video=video)
-    out = {"task": task.name, "checkpoint": str(args.checkpoint), "mode": args.mode,
+    out = {"task": task.name, "checkpoint": meta["checkpoint_path"], "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
            "return": result["eval/return"], "length": result["eval/length"],
            **({"videos": [str(path) for path in video.written]} if video else {})}
@@ -195,7 +206,10 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     """The parser; `argv` only tailors the help's defaults to a given --task / --algo."""
     from ogpo.config import ALGO_PRESETS
 
+    from ogpo import __version__
+
     parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"ogpo {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("tasks", help="list registered tasks")
     p.add_argument("--show-defaults", action="store_true",
@@ -205,13 +219,13 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
 
     p = sub.add_parser("demos", help="generate scripted-expert demonstrations, written in the suite's own format")
     p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=int, default=100)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=positive_int, default=100, help="demonstration episodes to record (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the expert's resets and action noise (default 0)")
     p.add_argument("--out", help="output file (.npz OGBench, .hdf5 robomimic, .zarr diffusion_policy); default: "
                    "the task's demo_file in the current directory")
     p.set_defaults(func=cmd_demos)
 
-    p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow policy")
+    p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow or diffusion policy (--policy.kind)")
     p.add_argument("--task")
     p.add_argument("--demos", help="demonstration file, data-set dir or data-set root (see `ogpo tasks`); default: "
                    "generate with the task's scripted expert")
@@ -233,21 +247,26 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--demos", help="demonstrations for train.demos_in_buffer and for the offline critic pretraining "
                    "of calql and wsrl; default: the BC run's demonstration file (<policy>/<task demo_file>)")
     p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
-    p.add_argument("--run-dir")
-    p.add_argument("--task")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--device")
+    p.add_argument("--run-dir", help="the run directory to create (default runs/<task>-<algo>-<time>)")
+    p.add_argument("--task", help="the task (default: the BC checkpoint's; `ogpo tasks` lists them)")
+    p.add_argument("--seed", type=int, help="seed of networks, sampling and env resets (= --train.seed; default 0)")
+    p.add_argument("--device", help="torch device, cpu or cuda (= --train.device; default cpu)")
     from ogpo.config import METHOD_SECTIONS
 
-    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS), argv)
+    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS), argv, notes={
+        "policy": "Fine-tuning takes these from the BC checkpoint (the defaults below are the preset's, not the "
+                  "checkpoint's); a flag changes how the network samples (sigma, clipping), a different network "
+                  "shape is refused."})
     p.set_defaults(func=cmd_finetune)
 
     p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes")
     p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--envs", type=int, default=10)
-    p.add_argument("--mode", default="ode", choices=("ode", "sde"))
-    p.add_argument("--seed", type=int, default=12345)
+    p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes (default 50)")
+    p.add_argument("--envs", type=positive_int, default=10, help="environments stepped in parallel (default 10)")
+    p.add_argument("--mode", default="ode", choices=("ode", "sde"),
+                   help="how the policy samples: ode (deterministic, as fine-tuning evaluates) or sde (default ode)")
+    p.add_argument("--seed", type=int, default=12345,
+                   help="seed of the episodes' initial states and of the policy's noise (default 12345)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=0)
     p.add_argument("--video", metavar="DIR", help="write MP4s of the first episodes here (offscreen rendering)")
@@ -270,7 +289,8 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--run-dir")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")
-    p.add_argument("--final-episodes", type=int, default=50)
+    p.add_argument("--final-episodes", type=positive_int, default=50,
+                   help="fresh episodes of the final evaluation of each rule (default 50)")
     _config_parser(p, argv=argv)
     p.set_defaults(func=cmd_demo)
 
@@ -309,7 +329,7 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--bc", action="append", metavar="TASK=RUN_DIR", help="start TASK from this BC run (repeatable)")
     p.add_argument("--local", action="store_true", help="run one after another in this process, without Ray")
     p.add_argument("--address", help="Ray cluster address (default: $RAY_ADDRESS, else a new local Ray)")
-    p.add_argument("--cpus-per-run", type=int, default=1, help="Ray CPUs, torch threads and env workers per run")
+    p.add_argument("--cpus-per-run", type=positive_int, default=1, help="Ray CPUs, torch threads and env workers per run")
     p.add_argument("--gpus-per-run", type=float,
                    help="Ray GPUs per run with train.device cuda (default 0.25: four runs share a GPU; CPU runs ask none)")
     p.add_argument("--dry-run", action="store_true", help="print the grid and what each run would do")

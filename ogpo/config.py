@@ -159,7 +159,7 @@ class TrainConfig:
     task: str = "cube-single"
     """Task name (see `ogpo tasks`)."""
     algo: str = "ogpo+"
-    """Fine-tuning method (see `ogpo algos`): ogpo, ogpo+, ogpo+ca or a baseline (awr, fpo, bptt, qc, dsrl, expo)."""
+    """Fine-tuning method: ogpo, ogpo+, ogpo+ca or a baseline (`ogpo algos` describes each)."""
     seed: int = 0
     """Seed of networks, sampling and environment resets."""
     device: str = "cpu"
@@ -517,6 +517,39 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }
 
 
+# Allowed ranges (inclusive; None: unbounded) of the numeric fields a wrong sign or a zero would break,
+# checked wherever a value is set (presets, TOML, flags, grids).
+RANGES: dict[str, tuple[float | None, float | None]] = {
+    **{f"train.{k}": (1, None) for k in ("num_envs", "env_steps", "actor_update_every", "buffer_capacity",
+                                          "eval_every", "eval_episodes", "eval_envs", "env_fault_window",
+                                          "checkpoint_every", "keep_checkpoints", "log_every")},
+    **{f"train.{k}": (0, None) for k in ("warmup_env_steps", "utd", "endpoint_eval_episodes", "eval_acting_every",
+                                          "video_every", "video_episodes", "env_fault_limit", "threads")},
+    "train.env_workers": (-1, None),
+    **{f"policy.{k}": (1, None) for k in ("horizon", "denoising_steps", "hidden_dim", "num_layers", "time_embed_dim",
+                                           "image_embed_dim", "frame_stack")},
+    **{f"policy.{k}": (0, None) for k in ("sigma", "noise_clip", "min_std", "obs_clip", "image_shift")},
+    **{f"critic.{k}": (1, None) for k in ("num_critics", "hidden_dim", "num_layers", "batch_size")},
+    "critic.lr": (0, None), "critic.weight_decay": (0, None), "critic.tau": (0, 1), "critic.discount": (0, 1),
+    **{f"actor.{k}": (1, None) for k in ("num_states", "bc_batch_size", "act_best_of_n")},
+    "actor.group_size": (2, None),  # the group mean is the baseline: one chain per state has no advantage
+    **{f"actor.{k}": (0, None) for k in ("lr", "lr_warmup", "lr_decay", "lr_end", "grad_clip", "clip_eps",
+                                          "critic_warmup_updates", "bc_weight", "act_heads")},
+    "actor.tau": (0, 1), "actor.success_min_steps": (-1, None),
+    **{f"pretrain.{k}": (1, None) for k in ("num_demos", "batch_size", "eval_every")},
+    **{f"pretrain.{k}": (0, None) for k in ("max_steps", "lr", "eval_episodes", "clip_rollbacks")},
+}
+
+
+def check_range(key: str, value: Any) -> None:
+    """An OGPOError naming `key` and its allowed range if `value` falls outside RANGES."""
+    low, high = RANGES.get(key, (None, None))
+    if (low is not None and value < low) or (high is not None and value > high):
+        allowed = (f"between {low} and {high}" if low is not None and high is not None else
+                   f"at least {low}" if low is not None else f"at most {high}")
+        raise OGPOError(f"{key} must be {allowed}, got {value}")
+
+
 def _convert(value: Any, kind: type, key: str) -> Any:
     if kind is bool and isinstance(value, str):
         if value.lower() in ("1", "true", "yes", "on"):
@@ -546,6 +579,7 @@ def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
         converted = _convert(value, hints[name], key)
         if key in CHOICES and converted not in CHOICES[key]:
             raise OGPOError(f"{key}: unknown value {converted!r}; choose one of {', '.join(CHOICES[key])}")
+        check_range(key, converted)
         setattr(target, name, converted)
     return cfg
 
@@ -584,9 +618,11 @@ def field_docs(cls: type) -> dict[str, str]:
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS,
-                         task: str | None = None, algo: str | None = None) -> None:
+                         task: str | None = None, algo: str | None = None,
+                         notes: dict[str, str] | None = None) -> None:
     """One `--section.field` flag per config field, help from its docstring and the value each preset resolves
-    to for `task` and `algo` (the layering of `build_config`); unset flags stay None."""
+    to for `task` and `algo` (the layering of `build_config`); unset flags stay None. `notes`: a line of help
+    per section (its argument group's description)."""
     resolved = {}
     for preset in PRESETS:
         try:
@@ -595,7 +631,7 @@ def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, .
             resolved[preset] = build_config(preset)
     where = f" for task {resolved['cpu'].train.task}, algo {resolved['cpu'].train.algo}"
     for section in sections:
-        group = parser.add_argument_group(f"{section} options")
+        group = parser.add_argument_group(f"{section} options", (notes or {}).get(section))
         docs = field_docs(type(getattr(resolved["cpu"], section)))
         for f in fields(getattr(resolved["cpu"], section)):
             key = f"{section}.{f.name}"

@@ -27,7 +27,7 @@ from ogpo.config import RunConfig
 from ogpo.envs.registry import task_from_metadata
 from ogpo.normalization import Normalizer
 from ogpo.policies import task_policy
-from ogpo.train.checkpoint import load_checkpoint
+from ogpo.train.checkpoint import load_checkpoint, load_intact
 
 EXPORT_FORMAT, EXPORT_VERSION = "ogpo-policy", 1
 """`config.json` of an export names its format and version; a newer version than this one is refused."""
@@ -115,7 +115,7 @@ def _from_checkpoint(path: Path | str, device) -> tuple[nn.ModuleDict, Algorithm
     meta, _ = load_checkpoint(path, groups=())
     cfg = RunConfig.from_dict(meta["config"])
     networks, algo = build_networks(cfg, meta["task"], meta.get("kind"), device)
-    _, states = load_checkpoint(path, groups=tuple(networks.keys()))
+    meta, states = load_intact(path, lambda _: tuple(networks.keys()))  # the newest checkpoint whose networks are intact
     for name, module in networks.items():
         module.load_state_dict(states[name])
     return networks.eval(), algo, cfg, Normalizer.from_dict(meta["normalizer"]), meta
@@ -132,7 +132,7 @@ def export_policy(checkpoint: Path | str, out: Path | str) -> Path:
     save_model(networks, str(out / "model.safetensors"))
     config = {"format": EXPORT_FORMAT, "format_version": EXPORT_VERSION, "kind": meta.get("kind"),
               "networks": list(networks.keys()), "config": cfg.to_dict(), "normalizer": normalizer.to_dict(),
-              "task": meta["task"], "source_checkpoint": str(checkpoint)}
+              "task": meta["task"], "source_checkpoint": meta["checkpoint_path"]}
     (out / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
     return out
 

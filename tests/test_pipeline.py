@@ -66,7 +66,7 @@ def test_clip_bc_stops_at_threshold(tmp_path):
     summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
     rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     successes = [r["eval/success_rate"] for r in rows]
-    assert summary["clipped"] and successes[-1] >= 0.3
+    assert summary["clipped"] and successes[-1] >= 0.3 and summary["policy_kind"] == "flow"
     assert all(s < 0.3 for s in successes[:-1])  # stopped at the first evaluation that reached it
     assert summary["bc_steps"] < 3000 and rows[-1]["bc_step"] == summary["bc_steps"]
     meta, _ = load_checkpoint(tmp_path)
@@ -249,6 +249,20 @@ def test_bad_inputs_get_clear_messages(tmp_path, capsys):
         assert main(argv) == 2, argv
         err = capsys.readouterr().err
         assert re.search(pattern, err, re.S), (argv, err)
+
+
+def test_out_of_range_values_are_refused_where_they_are_parsed(capsys):
+    for key, value, allowed in (("train.num_envs", "-4", "at least 1"), ("train.env_steps", "-100", "at least 1"),
+                                ("critic.tau", "1.5", "between 0 and 1"), ("actor.group_size", "1", "at least 2")):
+        with pytest.raises(OGPOError, match=rf"{key} must be {allowed}, got {value}"):
+            build_config("cpu", task="lift", overrides={key: value})
+        assert main(["config", "--task", "lift", f"--{key}", value]) == 2
+        assert f"{key} must be {allowed}" in capsys.readouterr().err
+    for episodes in ("-3", "0"):
+        with pytest.raises(SystemExit) as stopped:
+            main(["demos", "--task", "lift", "--episodes", episodes])
+        assert stopped.value.code == 2
+        assert f"--episodes: must be at least 1, got {episodes}" in capsys.readouterr().err
 
 
 def test_unknown_algorithm_with_valid_policy(tmp_path, pointmaze_bc, capsys):

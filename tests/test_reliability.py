@@ -68,6 +68,27 @@ def test_checkpoints_record_checksums_and_a_truncated_file_is_skipped_on_resume(
     assert rows(tmp_path / "cut") == rows(tmp_path / "chosen")
 
 
+def test_eval_export_and_load_policy_name_the_damaged_checkpoint_they_skip(full_run, tmp_path, capsys):
+    import ogpo
+    from ogpo.cli import main
+
+    _, full_path = full_run
+    shutil.copytree(full_path, tmp_path / "run")
+    names = numbered(tmp_path / "run")
+    newest, older = (tmp_path / "run" / "checkpoints" / n for n in (names[-1], names[-2]))
+    policy = newest / "policy.safetensors"
+    policy.write_bytes(policy.read_bytes()[: policy.stat().st_size // 2])  # a truncated policy file
+    assert main(["eval", "--checkpoint", str(tmp_path / "run"), "--episodes", "2", "--envs", "2"]) == 0
+    out, err = capsys.readouterr()
+    assert f"skipping damaged checkpoint {newest}" in err and f"using {older.name}" in err
+    assert json.loads(out.strip().splitlines()[-1])["checkpoint"] == str(older)
+    assert main(["export", "--checkpoint", str(tmp_path / "run"), "--out", str(tmp_path / "export")]) == 0
+    assert f"skipping damaged checkpoint {newest}" in capsys.readouterr().err
+    assert json.loads((tmp_path / "export" / "config.json").read_text())["source_checkpoint"] == str(older)
+    assert ogpo.load_policy(tmp_path / "run").meta["checkpoint_path"] == str(older)
+    assert f"skipping damaged checkpoint {newest}" in capsys.readouterr().err
+
+
 def test_resume_from_a_chosen_checkpoint(bc, full_run, tmp_path):
     cfg, bc_path = bc
     full, full_path = full_run

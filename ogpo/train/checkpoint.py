@@ -19,10 +19,11 @@ import json
 import os
 import shutil
 import signal
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
@@ -219,6 +220,25 @@ def find_checkpoint(path: Path | str, name: str | None = None, groups: tuple[str
         skipped.append((candidate, problem))
     reasons = "; ".join(f"{p.name}: {why}" for p, why in skipped)
     raise OGPOError(f"{path} has no intact checkpoint ({reasons}); re-run the phase that wrote it")
+
+
+def report_skipped(resolved: Resolved, doing: str) -> None:
+    """Name on stderr each newer checkpoint `resolved` skipped as damaged, and the one `doing` (e.g. "using") instead."""
+    for skipped, why in resolved.skipped:
+        print(f"ogpo: skipping damaged checkpoint {skipped}: {why}; {doing} {resolved.path.name}", file=sys.stderr)
+
+
+def load_intact(path: Path | str, groups_of: Callable[[dict], tuple[str, ...]]) -> tuple[dict, dict[str, Any]]:
+    """(meta, states) of the newest checkpoint of `path` whose metadata and groups `groups_of(meta)` are intact, for
+    the readers of a run (eval, export, load_policy); damaged newer ones are named on stderr, and
+    `meta["checkpoint_path"]` is the checkpoint read."""
+    meta, _ = load_checkpoint(path, groups=())
+    groups = groups_of(meta)
+    resolved = find_checkpoint(path, groups=groups)
+    report_skipped(resolved, "using")
+    meta, states = load_checkpoint(path, groups, resolved=resolved)
+    meta["checkpoint_path"] = str(resolved.path)
+    return meta, states
 
 
 def resolve_checkpoint(path: Path | str) -> Path:

@@ -23,7 +23,7 @@ from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import GenerativePolicy, task_policy
-from ogpo.train.checkpoint import load_checkpoint
+from ogpo.train.checkpoint import load_checkpoint, load_intact
 from ogpo.train.timing import PhaseTimer
 from ogpo.video import VideoRequest
 
@@ -138,6 +138,7 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
     meta, _ = load_checkpoint(path, groups=())
     acting = meta.get("acting_policy", "policy")
     cfg = RunConfig.from_dict(meta["config"])
+    algo = None
     task = task_from_metadata(meta["task"])
     if (task.obs_dim, task.act_dim) != (meta["task"]["obs_dim"], meta["task"]["act_dim"]):
         raise OGPOError(f"checkpoint {path} was saved for {meta['task']['name']} with observation/action sizes "
@@ -147,11 +148,9 @@ def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[Genera
     normalizer = Normalizer.from_dict(meta["normalizer"])
     if acting == "algorithm":  # the method acts with more than its policy (best-of-N under Q, noise/edit policies)
         algo = make_algorithm(policy, cfg, device, training=False)
-        _, states = load_checkpoint(path, groups=tuple(algo.modules()))
-        for name, module in algo.modules().items():
-            module.load_state_dict(states[name])
-            module.eval()
-        return algo, normalizer, meta
-    _, states = load_checkpoint(path, groups=(acting,))
-    policy.load_state_dict(states[acting])
-    return policy.eval(), normalizer, meta
+    modules = algo.modules() if algo is not None else {acting: policy}
+    meta, states = load_intact(path, lambda _: tuple(modules))  # the newest checkpoint whose networks are intact
+    for name, module in modules.items():
+        module.load_state_dict(states[name])
+        module.eval()
+    return (algo if algo is not None else policy), normalizer, meta

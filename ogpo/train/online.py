@@ -13,7 +13,7 @@ evaluation and checkpoint follow (a finished run is not resumed, so it needs no 
 
 from __future__ import annotations
 
-import sys
+import time
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,7 +31,7 @@ from ogpo.envs.registry import task_from_metadata
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import task_policy
-from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
+from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, report_skipped, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs
 from ogpo.critics import aggregate
@@ -108,9 +108,7 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
     named `checkpoint`). `stop_after_env_steps` simulates an interruption."""
     if resume:
         resolved = find_checkpoint(run_path, checkpoint)
-        for skipped, why in resolved.skipped:
-            print(f"ogpo: skipping damaged checkpoint {skipped}: {why}; resuming from {resolved.path.name}",
-                  file=sys.stderr)
+        report_skipped(resolved, "resuming from")
         meta, states = load_checkpoint(run_path, resolved=resolved)
         run = RunDir.open_existing(run_path, purge_step=meta["loop"]["env_steps"])
         cfg = run.cfg  # a resumed run always continues under its own resolved config
@@ -195,16 +193,20 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
             state.next_video = state.env_steps + t.video_every
         endpoint = final or state.env_steps == 0
         episodes = t.endpoint_eval_episodes if endpoint and t.endpoint_eval_episodes > 0 else t.eval_episodes
+        tick = time.perf_counter()
         result = evaluate(task, algo.evaluation_policy(), normalizer, episodes, t.eval_envs, t.seed + 1,
                           t.eval_mode, device, eval_envs, probe, video, timer, "eval/online")
+        result["time/eval_online_s"] = time.perf_counter() - tick
         if probe is not None:
             write_q_vs_mc(run.path, state.env_steps, probe.pairs)
         if (t.eval_acting and algo.evaluation_policy() is not algo  # the rollout rule itself (e.g. best-of-N)
                 and (final or state.env_steps >= state.next_acting_eval)):
             state.next_acting_eval = state.env_steps + t.eval_acting_every
+            tick = time.perf_counter()
             acting = evaluate(task, algo, normalizer, episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs,
                               timer=timer, phase="eval/acting")
-            result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()})
+            result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()},
+                          **{"time/eval_acting_s": time.perf_counter() - tick})
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
 

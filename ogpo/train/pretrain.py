@@ -74,7 +74,8 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
             "demos": {"source": demos.source, "episodes": demos.num_episodes, "steps": len(demos.observations),
                       "file": demo_file, "filter": demo_filter},
             "acting_policy": "policy"}
-    summary = {"bc_steps": 0, "bc_success": None, "clipped": False, "bc_overshoot": False, "bc_rollbacks": 0}
+    summary = {"policy_kind": cfg.policy.kind, "bc_steps": 0, "bc_success": None, "clipped": False,
+               "bc_overshoot": False, "bc_rollbacks": 0}
     running_loss, done, interval, since_eval = 0.0, 0, p.eval_every, 0
     # (step, policy state, optimiser state) at the last evaluation below the clip threshold, or the start
     previous = (0, copy.deepcopy(policy.state_dict()), copy.deepcopy(optimizer.state_dict()))
