@@ -92,9 +92,9 @@ def worker(spec: dict) -> dict:
     return summary
 
 
-def launch(spec: dict, root: Path) -> tuple[subprocess.Popen, Path]:
+def launch(spec: dict, root: Path, raw: Path) -> tuple[subprocess.Popen, Path]:
     spec_path = root / f"{Path(spec['run_dir']).name}.spec.json"
-    out_path = root / f"{Path(spec['run_dir']).name}.out.json"
+    out_path = raw / f"{Path(spec['run_dir']).name}.out.json"
     spec_path.write_text(json.dumps(spec))
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
            "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -207,11 +207,16 @@ def main() -> None:
                         help="a named set of overrides (default: new= and baseline= the settings before the change)")
     parser.add_argument("--modes", default="alone,shared", help="alone, shared (two identical runs side by side)")
     parser.add_argument("--out", help="write the JSON here")
+    parser.add_argument("--raw", help="keep each run's output (<arm>-<mode>-<i>.out.json: its summary, split and "
+                                      "metric rows) in this folder")
+    parser.add_argument("--recompute", action="store_true", help="compute the figures from --raw's outputs, running nothing")
     args = parser.parse_args()
     if args.worker:
         spec = json.loads(Path(args.worker[0]).read_text())
         Path(args.worker[1]).write_text(json.dumps(worker(spec)))
         return
+    if args.recompute and not args.raw:
+        parser.error("--recompute reads the runs' outputs from --raw DIR")
     if not args.bc:
         parser.error("--bc BC_RUN_DIR is required (build one with `ogpo sweep`, or `ogpo pretrain`)")
     import tomllib
@@ -227,6 +232,8 @@ def main() -> None:
     results: dict = {name: {} for name in arms}
     with tempfile.TemporaryDirectory(prefix="whole-loop-") as tmp:
         root = Path(tmp)
+        raw = Path(args.raw) if args.raw else root
+        raw.mkdir(parents=True, exist_ok=True)
         for mode in modes:
             for name, overrides in arms.items():  # interleaved: every arm in one mode before the next mode
                 copies = 2 if mode == "shared" else 1
@@ -234,12 +241,16 @@ def main() -> None:
                           "run_dir": str(root / f"{name}-{mode}-{i}"), "overrides": {**common, **overrides},
                           "measure": measure}
                          for i in range(copies)]
-                print(f"[whole_loop] {name} {mode}: {copies} run(s) of {args.env_steps} env steps", flush=True)
-                launched = [launch(spec, root) for spec in specs]
-                for process, _ in launched:
-                    if process.wait() != 0:
-                        raise SystemExit(f"a {name} {mode} run failed (exit {process.returncode})")
-                runs = [figures(json.loads(out.read_text()), budget) for _, out in launched]
+                if args.recompute:
+                    outs = [raw / f"{Path(spec['run_dir']).name}.out.json" for spec in specs]
+                else:
+                    print(f"[whole_loop] {name} {mode}: {copies} run(s) of {args.env_steps} env steps", flush=True)
+                    launched = [launch(spec, root, raw) for spec in specs]
+                    for process, _ in launched:
+                        if process.wait() != 0:
+                            raise SystemExit(f"a {name} {mode} run failed (exit {process.returncode})")
+                    outs = [out for _, out in launched]
+                runs = [figures(json.loads(out.read_text()), budget) for out in outs]
                 results[name][mode] = {"runs": runs, **{key: statistics.median(r[key] for r in runs) for key in
                                                         ("env_steps_per_s", "bound_env_steps_per_s",
                                                          "measured_env_steps_per_s", "projected_run_minutes")}}
@@ -263,8 +274,8 @@ def main() -> None:
         "results": results,
         "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
                                  text=True).stdout.strip(),
-        "command": "python benchmarks/whole_loop.py " + " ".join(
-            os.path.relpath(a, ROOT) if a.startswith(str(ROOT)) else a for a in sys.argv[1:]),
+        "command": "python benchmarks/whole_loop.py " + " ".join(  # the measuring command
+            os.path.relpath(a, ROOT) if a.startswith(str(ROOT)) else a for a in sys.argv[1:] if a != "--recompute"),
         "machine": f"{os.cpu_count()} cores",
     }
     text = json.dumps(report, indent=2)
