@@ -90,12 +90,14 @@ def mode_fractions(actions: np.ndarray) -> tuple[float, float]:
 
 def test_qc_concentrates_on_one_mode_of_bimodal(tmp_path):
     """Measured: BC start 47% / 53% of actions left / right of x = 0, 9% / 13% near the left / right optimum.
-    QC after 800 env steps, at its authors' settings (critic first trained by TD on the demonstrations, which
-    cover both sides): 18.5% / 81.5% near them, 6.9% / 93.1% after 1600 steps; without that critic pretraining
-    (`qc.critic_pretrain_steps 0`, ogpo's QC before the baselines issue) 0% / 100% at 800. The demo-trained
-    critic slows the collapse onto one mode but does not prevent it."""
+    QC at its authors' settings (critic first trained by TD on the demonstrations, which cover both sides), when
+    runs drained their envs past the budget: 18.5% / 81.5% near them after "800" env steps, 6.9% / 93.1% after
+    1600; without that critic pretraining (`qc.critic_pretrain_steps 0`) 0% / 100% at 800. With the exact budget,
+    21.3% / 78.7% at 800, so the test runs 1200. The demo-trained critic slows the collapse onto one mode but does
+    not prevent it."""
     # Its acting rule is what concentrates (qc.evaluate best_of_n); its critic first learns on the demonstrations.
-    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides={**BIMODAL, "qc.evaluate": "best_of_n"})
+    cfg = build_config("cpu", task="toy-bimodal", algo="qc", overrides={**BIMODAL, "qc.evaluate": "best_of_n",
+                                                                         "train.env_steps": 1200})
     demos = get_task("toy-bimodal").expert(1000, 0)
     pretrain(cfg, tmp_path / "bc", demos, progress=False)
     finetune(cfg, tmp_path / "qc", init_checkpoint=tmp_path / "bc", demos=demos, progress=False)
