@@ -89,6 +89,7 @@ def worker(spec: dict) -> dict:
     summary["wall_s"] = time.perf_counter() - tick
     summary["config"] = {"train": vars(full.train), "measured_with": {**spec["measure"], "train.compile": cfg.train.compile}}
     summary["rows"] = [json.loads(line) for line in (Path(spec["run_dir"]) / "metrics.jsonl").read_text().splitlines()]
+    summary["checkpoint"] = os.path.relpath(summary["checkpoint"], Path(spec["run_dir"]).parent)  # no machine paths
     return summary
 
 
