@@ -46,10 +46,11 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# The settings before the speed change (the README's whole-loop table names each): an eager learner, and both
-# rules evaluated on 50 episodes at every evaluation (the grid's settings then).
+# The settings before the speed change (the README's whole-loop table names each): an eager learner, both rules
+# evaluated on 50 episodes at every evaluation (the grid's settings then), and robosuite's own control substeps.
+# A key `env:NAME` sets environment variable NAME in the run's process instead of a config field.
 BASELINE = {"train.precision": "fp32", "train.compile": "none", "train.eval_acting_every": 0,
-            "train.eval_episodes": 50, "train.endpoint_eval_episodes": 0}
+            "train.eval_episodes": 50, "train.endpoint_eval_episodes": 0, "env:OGPO_ROBOSUITE_CONTROLLER": "robosuite"}
 
 
 def parse_arm(text: str) -> tuple[str, dict]:
@@ -78,6 +79,7 @@ def worker(spec: dict) -> dict:
     from ogpo.train.online import finetune
 
     meta, _ = load_checkpoint(spec["bc"], groups=())
+    spec["overrides"] = {k: v for k, v in spec["overrides"].items() if not k.startswith("env:")}  # set by `launch`
     full = build_config("cpu", task=spec["task"], algo="ogpo+", overrides=spec["overrides"])  # the projected run's
     cfg = build_config("cpu", task=spec["task"], algo="ogpo+", overrides={**spec["overrides"], **spec["measure"]})
     cfg.policy = RunConfig.from_dict(meta["config"]).policy
@@ -98,7 +100,8 @@ def launch(spec: dict, root: Path, raw: Path) -> tuple[subprocess.Popen, Path]:
     out_path = raw / f"{Path(spec['run_dir']).name}.out.json"
     spec_path.write_text(json.dumps(spec))
     env = {**os.environ, "PYTHONPATH": f"{ROOT}{os.pathsep}{os.environ.get('PYTHONPATH', '')}",
-           "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+           "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+           **{key.removeprefix("env:"): value for key, value in spec["overrides"].items() if key.startswith("env:")}}
     process = subprocess.Popen([sys.executable, __file__, "--worker", str(spec_path), str(out_path)], env=env)
     return process, out_path
 
@@ -205,7 +208,8 @@ def main() -> None:
     parser.add_argument("--eval-episodes", type=int, default=10,
                         help="episodes per rule at each of the short run's two evaluations (it measures the cost per episode)")
     parser.add_argument("--arm", action="append", default=[], metavar="NAME=KEY=V,KEY=V",
-                        help="a named set of overrides (default: new= and baseline= the settings before the change)")
+                        help="a named set of overrides, `env:NAME=V` for an environment variable (default: new= and "
+                             "baseline= the settings before the change)")
     parser.add_argument("--modes", default="alone,shared", help="alone, shared (two identical runs side by side)")
     parser.add_argument("--out", help="write the JSON here")
     parser.add_argument("--raw", help="keep each run's output (<arm>-<mode>-<i>.out.json: its summary, split and "

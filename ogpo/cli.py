@@ -31,6 +31,21 @@ def _named_in_argv(argv: list[str], *flags: str) -> str | None:
     return None
 
 
+def method_names() -> tuple[str, ...]:
+    """The fine-tuning methods of the registry (`ogpo algos`), for the help of `--algo` and `--train.algo`."""
+    from ogpo.algos import ALGORITHMS
+
+    return tuple(ALGORITHMS)
+
+
+def _algo_argument(parser: argparse.ArgumentParser) -> None:
+    from ogpo.config import LazyHelp
+
+    parser.add_argument("--algo", action=LazyHelp, render=lambda: (
+        f"fine-tuning method (= --train.algo; default ogpo+; `ogpo algos` describes them): "
+        f"{', '.join(method_names())}"))
+
+
 def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain"),
                    argv: list[str] = (), notes: dict[str, str] | None = None) -> None:
     from ogpo.config import PRESETS, add_config_arguments
@@ -40,7 +55,7 @@ def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy",
     parser.add_argument("--config", metavar="FILE",
                         help="TOML of [section] tables (as `ogpo config` prints); flags given on the command line win")
     add_config_arguments(parser, sections, _named_in_argv(argv, "--task", "--train.task"),
-                         _named_in_argv(argv, "--algo", "--train.algo"), notes)
+                         _named_in_argv(argv, "--algo", "--train.algo"), notes, {"train.algo": method_names})
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -128,11 +143,12 @@ def cmd_eval(args) -> dict:
     import torch
 
     from ogpo.envs.registry import task_from_metadata
-    from ogpo.train.evaluate import evaluate, load_acting_policy
+    from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
 
     from ogpo.video import VideoRequest, prepare_rendering
 
-    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device)
+    rule = args.mode == "acting"
+    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device, rule=rule)
     task = task_from_metadata(meta["task"])
     video = None
     if args.video:
@@ -140,8 +156,12 @@ def cmd_eval(args) -> dict:
         video = VideoRequest(Path(args.video), min(args.video_episodes, args.episodes))
     if args.threads:
         torch.set_num_threads(args.threads)
-    result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device,
-                      video=video)
+    if rule:
+        result = evaluate_acting_rule(task, policy, normalizer, args.episodes, args.envs, args.seed, args.device,
+                                      video=video)
+    else:
+        result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device,
+                          video=video)
     out = {"task": task.name, "checkpoint": meta["checkpoint_path"], "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
            "return": result["eval/return"], "length": result["eval/length"],
@@ -204,8 +224,6 @@ def cmd_sweep(args) -> list:
 
 def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     """The parser; `argv` only tailors the help's defaults to a given --task / --algo."""
-    from ogpo.config import ALGO_PRESETS
-
     from ogpo import __version__
 
     parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
@@ -239,7 +257,7 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_pretrain)
 
     p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
-    p.add_argument("--algo", help=f"fine-tuning method (default ogpo+; `ogpo algos` describes them): {', '.join(ALGO_PRESETS)}")
+    _algo_argument(p)
     p.add_argument("--policy", help="BC run directory or checkpoint")
     p.add_argument("--resume", help="run directory to continue from its newest intact checkpoint")
     p.add_argument("--checkpoint", help="with --resume: continue from this checkpoint (a name under RUN/checkpoints, "
@@ -259,23 +277,31 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
                   "shape is refused."})
     p.set_defaults(func=cmd_finetune)
 
-    p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes")
-    p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
+    p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes",
+                       description="Evaluate a run's newest intact checkpoint (or a checkpoint directory) on fresh "
+                                   "episodes; prints JSON with the task, the checkpoint used, the mode, success_rate, "
+                                   "episodes, return and length.")
+    p.add_argument("--checkpoint", required=True, help="run directory (its newest intact checkpoint) or checkpoint directory")
     p.add_argument("--episodes", type=positive_int, default=50, help="evaluation episodes (default 50)")
-    p.add_argument("--envs", type=positive_int, default=10, help="environments stepped in parallel (default 10)")
-    p.add_argument("--mode", default="ode", choices=("ode", "sde"),
-                   help="how the policy samples: ode (deterministic, as fine-tuning evaluates) or sde (default ode)")
+    p.add_argument("--envs", type=positive_int, default=10,
+                   help="environments stepped in parallel; the episodes are spread over them (default 10)")
+    p.add_argument("--mode", default="ode", choices=("ode", "sde", "acting"),
+                   help="what acts: ode, the evaluated policy by deterministic ODE sampling, as the run's eval/* "
+                        "metrics (OGPO: the online actor; default); sde, the same policy by SDE sampling; acting, "
+                        "the rollout acting rule, as the run's eval_acting/* metrics (OGPO: the best of "
+                        "actor.act_best_of_n EMA-actor SDE chunks under the target critic; fine-tuning runs only)")
     p.add_argument("--seed", type=int, default=12345,
-                   help="seed of the episodes' initial states and of the policy's noise (default 12345)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=0)
+                   help="seed of the episodes' initial states and of the policy's noise; a run's own evaluations "
+                        "use its train.seed + 1 (default 12345)")
+    p.add_argument("--device", default="cpu", help="torch device, cpu or cuda (default cpu)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own choice)")
     p.add_argument("--video", metavar="DIR", help="write MP4s of the first episodes here (offscreen rendering)")
     p.add_argument("--video-episodes", type=int, default=4, help="episodes to film with --video")
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("config", help="print the fully resolved config (preset, task, algo, flags) as TOML")
-    p.add_argument("--task")
-    p.add_argument("--algo")
+    p.add_argument("--task", help="the task (= --train.task; `ogpo tasks` lists them, or gym:ID, MODULE:FACTORY)")
+    _algo_argument(p)
     _config_parser(p, ("train", "policy", "critic", "actor", "pretrain", *METHOD_SECTIONS), argv)
     p.set_defaults(func=cmd_config)
 

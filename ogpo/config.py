@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import importlib
 import inspect
 import json
 import tomllib
@@ -159,7 +160,7 @@ class TrainConfig:
     task: str = "cube-single"
     """Task name (see `ogpo tasks`)."""
     algo: str = "ogpo+"
-    """Fine-tuning method: ogpo, ogpo+, ogpo+ca or a baseline (`ogpo algos` describes each)."""
+    """Fine-tuning method (`ogpo algos` describes each)."""
     seed: int = 0
     """Seed of networks, sampling and environment resets."""
     device: str = "cpu"
@@ -541,6 +542,29 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 }
 
 
+def import_spec(spec: str, field: str, hint: str) -> Any:
+    """The object a `package.module:name` spec names (a task factory, a network factory), imported; an OGPOError
+    naming `field` and the spec, ending in `hint`, if it cannot be."""
+    module_name, sep, name = spec.rpartition(":")
+    if not sep or not module_name or not name:
+        raise OGPOError(f"{field} {spec!r} is not of the form package.module:name; {hint}")
+    try:
+        return getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise OGPOError(f"{field} {spec!r}: cannot import {name!r} from module {module_name!r} ({err}); {hint}") from err
+
+
+NETWORK_HINT = "give package.module:factory, importable on PYTHONPATH, with factory(obs_dim, chunk_dim, cfg) -> nn.Module"
+
+
+def network_factory(spec: str) -> Any:
+    """The function `policy.network` names, imported (where configs are built, so a typo is refused at once)."""
+    factory = import_spec(spec, "policy.network", NETWORK_HINT)
+    if not callable(factory):
+        raise OGPOError(f"policy.network {spec!r} names a {type(factory).__name__}, not a function; {NETWORK_HINT}")
+    return factory
+
+
 def check_range(key: str, value: Any) -> None:
     """An OGPOError naming `key` and its allowed range if `value` falls outside RANGES."""
     low, high = RANGES.get(key, (None, None))
@@ -587,7 +611,9 @@ def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
 def build_config(preset: str = "cpu", task: str | None = None, algo: str | None = None,
                  overrides: dict[str, Any] | None = None) -> RunConfig:
     """Defaults -> preset -> task defaults for that preset -> algorithm switches (ALGO_PRESETS, then the preset's
-    ALGO_PRESET_SCALES) -> the task's defaults for that algorithm and preset -> explicit overrides."""
+    ALGO_PRESET_SCALES) -> the task's defaults for that algorithm and preset -> explicit overrides. The task is
+    resolved (`get_task`: a `gym:` env is made and probed) and a `policy.network` factory imported, so a wrong one
+    is refused here, before anything runs."""
     from ogpo.envs.registry import get_task
 
     if preset not in PRESETS:
@@ -603,7 +629,10 @@ def build_config(preset: str = "cpu", task: str | None = None, algo: str | None 
     apply_overrides(cfg, ALGO_PRESETS[cfg.train.algo])
     apply_overrides(cfg, ALGO_PRESET_SCALES.get(cfg.train.algo, {}).get(preset, {}))
     apply_overrides(cfg, get_task(cfg.train.task).algo_defaults.get(cfg.train.algo, {}).get(preset, {}))
-    return apply_overrides(cfg, overrides)
+    apply_overrides(cfg, overrides)
+    if cfg.policy.network:
+        network_factory(cfg.policy.network)
+    return cfg
 
 
 @cache
@@ -617,12 +646,33 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
+class LazyHelp(argparse.Action):
+    """A plain `store` flag whose help text `render()` builds only when the help is shown, so building the parser
+    imports nothing it names (the method registry, `ogpo.algos`, imports torch)."""
+
+    def __init__(self, *args, render, **kwargs):
+        self.render = render
+        super().__init__(*args, **kwargs)
+
+    @property
+    def help(self) -> str:
+        return self.render()
+
+    @help.setter
+    def help(self, value) -> None:  # argparse sets it; the rendered text replaces it
+        pass
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, values)
+
+
 def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS,
                          task: str | None = None, algo: str | None = None,
-                         notes: dict[str, str] | None = None) -> None:
+                         notes: dict[str, str] | None = None, choices_of: dict[str, Any] | None = None) -> None:
     """One `--section.field` flag per config field, help from its docstring and the value each preset resolves
     to for `task` and `algo` (the layering of `build_config`); unset flags stay None. `notes`: a line of help
-    per section (its argument group's description)."""
+    per section (its argument group's description). `choices_of`: {key: function returning its choices}, called
+    when the help is shown (instead of `CHOICES`), e.g. the method registry for `train.algo`."""
     resolved = {}
     for preset in PRESETS:
         try:
@@ -635,11 +685,19 @@ def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, .
         docs = field_docs(type(getattr(resolved["cpu"], section)))
         for f in fields(getattr(resolved["cpu"], section)):
             key = f"{section}.{f.name}"
-            choices = f" {{{','.join(CHOICES[key])}}}" if key in CHOICES else ""
             values = {preset: getattr(getattr(cfg, section), f.name) for preset, cfg in resolved.items()}
             default = ", ".join(f"{preset}: {value}" for preset, value in values.items())
-            group.add_argument(f"--{key}", dest=key, default=None, metavar=f.type.upper() if isinstance(f.type, str) else "V",
-                               help=f"{docs.get(f.name, '')}{choices} (default {default}{where})")
+
+            def render(key=key, doc=docs.get(f.name, ""), default=default) -> str:
+                listed = (choices_of or {}).get(key, lambda: CHOICES.get(key))()
+                choices = f" {{{','.join(listed)}}}" if listed else ""
+                return f"{doc}{choices} (default {default}{where})"
+
+            metavar = f.type.upper() if isinstance(f.type, str) else "V"
+            if key in (choices_of or {}):
+                group.add_argument(f"--{key}", dest=key, default=None, metavar=metavar, action=LazyHelp, render=render)
+            else:
+                group.add_argument(f"--{key}", dest=key, default=None, metavar=metavar, help=render())
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:

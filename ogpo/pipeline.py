@@ -28,8 +28,20 @@ FINAL_EVAL_SEED_OFFSET = 1000
 
 
 def generate_demos(task_name: str, episodes: int, seed: int, out: Path | None) -> DemoSet:
-    """Roll the task's scripted expert; with `out` (a file, or a directory for the task's `demo_file`) save them
-    in the suite's own format."""
+    """Roll a task's scripted expert.
+
+    Arguments: `task_name` a task with a scripted expert (`ogpo tasks`); `episodes` how many; `seed` of the
+    expert's resets and action noise; `out` None (keep them in memory), a file (its suffix picks the format:
+    `.npz` OGBench, `.hdf5` robomimic, `.zarr` diffusion_policy) or a directory (the task's `demo_file` in it).
+
+    Returns the `DemoSet`: flat per-step `observations` [N, O], `actions` [N, A] and `rewards` [N] in env units,
+    `episode_ends` [E] and per-episode `success` [E]. A task without an expert raises OGPOError.
+
+    Example:
+
+        demos = ogpo.generate_demos("toy-pointmaze", 20, seed=0, out=None)
+        print(demos.num_episodes, demos.success.mean())
+    """
     from ogpo.envs.registry import get_task
 
     task = get_task(task_name)
@@ -62,8 +74,23 @@ def _run_dir(run_dir: str | Path | None, default: str) -> Path:
 def pretrain(task: str | None = None, run_dir: str | Path | None = None, *, demos: str | Path | DemoSet | None = None,
              demo_filter: str | None = None, preset: str = "cpu", overrides: dict[str, Any] | None = None,
              resume: str | Path | None = None, progress: bool = True) -> dict:
-    """Clip-BC on `demos` (a file, a folder, a data-set root, a DemoSet, or None for the scripted expert), or
-    `resume` a stopped BC run (on the demonstrations it recorded, unless `demos` is given)."""
+    """Clip-BC: train a flow or diffusion policy on demonstrations until its evaluated success reaches the weak
+    start (`pretrain.clip_threshold`), or `resume` a BC run a signal stopped.
+
+    Arguments: `task` a task name or spec (`get_task`); `run_dir` the run directory to create (default
+    `runs/<task>-bc-<time>`); `demos` a file, a folder, a data-set root, a `DemoSet`, or None for the task's
+    scripted expert (episodes written into `run_dir`); `demo_filter` a robomimic `mask/<filter>` split; `preset`
+    "cpu" or "paper"; `overrides` {"section.field": value}, applied last; `resume` a stopped BC run to continue
+    (on the demonstrations it recorded, unless `demos` is given); `progress` show a progress bar.
+
+    Returns the summary `ogpo pretrain` prints, a dict with keys `run_dir`, `policy_kind`, `bc_steps`,
+    `bc_success`, `clipped`, `bc_overshoot`, `bc_rollbacks` and `checkpoint`.
+
+    Example:
+
+        bc = ogpo.pretrain("toy-pointmaze", run_dir="runs/bc", overrides={"pretrain.max_steps": 2000})
+        print(bc["bc_success"], bc["checkpoint"])
+    """
     from ogpo.train.checkpoint import find_checkpoint, load_checkpoint
     from ogpo.train.pretrain import STOPPED, pretrain as train_bc
 
@@ -106,8 +133,25 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
              preset: str = "cpu", overrides: dict[str, Any] | None = None, demos: str | Path | None = None,
              demo_filter: str | None = None, resume: str | Path | None = None, checkpoint: str | None = None,
              progress: bool = True) -> dict:
-    """Fine-tune BC checkpoint `policy` online, or `resume` a run (from `checkpoint`, default its newest intact
-    one, under the run's own config)."""
+    """Fine-tune a BC policy online, or `resume` a fine-tuning run.
+
+    Arguments: `policy` a BC run or checkpoint directory (the task, network and normaliser come from it);
+    `run_dir` the run directory to create (default `runs/<task>-<algo>-<time>`); `algo` the method (default
+    "ogpo+"; `ogpo algos`); `preset` "cpu" or "paper"; `overrides` {"section.field": value}, applied last;
+    `demos` / `demo_filter` the demonstrations for `train.demos_in_buffer` and the offline critic pretraining of
+    calql and wsrl (default: the BC run's demonstration file); `resume` a run to continue under its own config;
+    `checkpoint` with `resume`, the checkpoint to continue from (a name under RUN/checkpoints; default the newest
+    intact one); `progress` show a progress bar.
+
+    Returns the summary `ogpo finetune` prints, a dict with keys `run_dir`, `env_steps`, `start_success`,
+    `final_success`, `eval_episodes`, `checkpoint`, `updates`, `timing` (seconds per phase) and `draining`. A run
+    stopped by SIGTERM / SIGINT raises `ogpo.Interrupted` after writing its checkpoint.
+
+    Example:
+
+        ft = ogpo.finetune("runs/bc", run_dir="runs/ft", algo="ogpo+", overrides={"train.env_steps": 20_000})
+        ogpo.finetune(resume="runs/ft")        # continue it later
+    """
     from ogpo.algos import pretrains_critic_offline
     from ogpo.train.online import finetune as train_online
 
@@ -135,11 +179,25 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
 
 def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset: str = "cpu",
          overrides: dict[str, Any] | None = None, final_episodes: int = 50, log=print) -> dict:
-    """demos -> clip-BC -> OGPO+ fine-tuning -> a final evaluation on fresh episodes -> plot -> summary; `log`
-    receives one line per stage. bf16 hidden layers where the CPU has them natively (README "Benchmarks")."""
-    from ogpo.deploy import load_policy
+    """The whole pipeline (`ogpo demo`): scripted demonstrations -> clip-BC -> OGPO+ fine-tuning -> a final
+    evaluation on fresh episodes of the online actor and of the acting rule -> plot. bf16 hidden layers where the
+    CPU has them natively (docs/benchmarks.md).
+
+    Arguments: `task` a task with a scripted expert; `run_dir` the folder for its `bc` and `ogpo+` runs (default
+    `runs/demo-<time>`); `preset` "cpu" or "paper"; `overrides` {"section.field": value}; `final_episodes`
+    episodes of each final evaluation; `log` receives one line per stage (default print).
+
+    Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success`, `finetune_start_success`,
+    `final_success` (the online actor), `final_success_acting` (the acting rule), `final_episodes`,
+    `env_steps`, `wall_time_s`, `run_dir` and `plot` (the success-curve PNG).
+
+    Example:
+
+        summary = ogpo.demo("toy-pointmaze", run_dir="runs/demo", log=lambda line: None)
+        print(summary["bc_success"], "->", summary["final_success"])
+    """
     from ogpo.envs.registry import get_task, task_from_metadata
-    from ogpo.train.evaluate import evaluate, load_acting_policy
+    from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
     from ogpo.train.online import finetune as train_online
     from ogpo.train.pretrain import pretrain as train_bc
 
@@ -160,9 +218,9 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
     env_task = task_from_metadata(meta["task"])
     final = evaluate(env_task, policy, normalizer, final_episodes, cfg.train.eval_envs,
                      cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.eval_mode, cfg.train.device)
-    acting = evaluate(env_task, load_policy(root / "ogpo+", "acting", cfg.train.device).algorithm, normalizer,
-                      final_episodes, cfg.train.eval_envs, cfg.train.seed + FINAL_EVAL_SEED_OFFSET, "sde",
-                      cfg.train.device)
+    rule, _, _ = load_acting_policy(root / "ogpo+", cfg.train.device, rule=True)
+    acting = evaluate_acting_rule(env_task, rule, normalizer, final_episodes, cfg.train.eval_envs,
+                                  cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.device)
     return {"task": env_task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
             "final_success": final["eval/success_rate"], "final_success_acting": acting["eval/success_rate"],
             "final_episodes": final["eval/episodes"],

@@ -18,7 +18,7 @@ from scipy import stats
 
 from ogpo import OGPOError
 from ogpo.config import RunConfig
-from ogpo.train.rundir import q_vs_mc_figure, read_q_vs_mc
+from ogpo.train.rundir import q_vs_mc_figure, read_provenance, read_q_vs_mc
 
 CONFIDENCE = 0.95
 THRESHOLDS = (0.5, 0.8, 0.95)
@@ -112,6 +112,8 @@ class Run:
     """(E,) env steps of the online evaluations, increasing, the first at 0 (the BC start)."""
     success: np.ndarray
     """(E,) success rate of each evaluation."""
+    provenance: dict
+    """What produced the run (`run_provenance`)."""
 
 
 def config_value(config: dict, key: str, where: Path):
@@ -133,6 +135,70 @@ def _field_default(config: dict, key: str, where: Path):
     return getattr(getattr(resolved, section), name)
 
 
+PROVENANCE_KEYS = ("commit", "grid_file", "preset", "overrides")
+
+
+def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
+    """What a run was produced from, as its directory records it: `commit` (provenance.json's git commits, joined;
+    None where the run predates them, "" where ogpo was no git checkout), `grid_file` (the sweep's --grid file; ""
+    for flags only or no sweep; None where sweep.json predates it), `preset` (config.json) and `overrides` (the
+    sweep's [set] / --set overrides, its variant's included; None for a run not made by a sweep)."""
+    provenance = read_provenance(path)
+    if sweep is None:
+        grid_file = ""  # not a sweep's run: no grid file
+    elif "grid_file" not in sweep:
+        grid_file = None  # a sweep.json written before sweeps recorded it
+    else:
+        grid_file = sweep["grid_file"] or ""
+    return {"commit": None if provenance is None else ", ".join(provenance["commits"]), "grid_file": grid_file,
+            "preset": config.get("preset"), "overrides": None if sweep is None else sweep.get("overrides")}
+
+
+def agreed(values: list[tuple[str, object]]) -> object:
+    """One value where every run has it; else a list of {"value", "runs"}, one per distinct value, in the order
+    they first occur. values: (run name, value) per run."""
+    distinct: list[dict] = []
+    for run, value in values:
+        entry = next((e for e in distinct if e["value"] == value), None)
+        if entry is None:
+            entry = {"value": value, "runs": []}
+            distinct.append(entry)
+        entry["runs"].append(run)
+    return distinct[0]["value"] if len(distinct) == 1 else distinct
+
+
+def report_provenance(runs: list[Run], root: Path) -> dict:
+    """Each of PROVENANCE_KEYS over all the report's runs (`agreed`), run names relative to `root`."""
+    names = [str(run.path.relative_to(root)) for run in runs]
+    return {key: agreed([(name, run.provenance[key]) for name, run in zip(names, runs)]) for key in PROVENANCE_KEYS}
+
+
+def _provenance_value(key: str, value) -> str:
+    if value is None:
+        return "not recorded"
+    if key == "overrides":
+        return f"`{', '.join(f'{k}={v}' for k, v in value.items())}`" if value else "none"
+    if key == "commit" and value:
+        return ", ".join(f"`{commit[:12]}{'+dirty' if commit.endswith('+dirty') else ''}`"
+                         for commit in value.split(", "))
+    return f"`{value}`" if value else "none"
+
+
+def provenance_line(provenance: dict) -> str:
+    """report.md's Provenance line: each key's value, or where runs disagree each value with its number of runs."""
+    parts = []
+    for key, label in zip(PROVENANCE_KEYS, ("commit", "grid", "preset", "overrides")):
+        value = provenance[key]
+        if isinstance(value, list):
+            shown = "; ".join(f"{_provenance_value(key, e['value'])} ({len(e['runs'])} run"
+                              f"{'s' if len(e['runs']) > 1 else ''})" for e in value)
+        else:
+            shown = _provenance_value(key, value)
+        parts.append(f"{label} {shown}")
+    split = any(isinstance(value, list) for value in provenance.values())
+    return "Provenance: " + ", ".join(parts) + (" (report.json names the runs of each)." if split else ".")
+
+
 def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
              metric: str = "eval") -> Run | None:
     """The run in directory `path`, or None when it has no online evaluations (e.g. a BC pretraining run).
@@ -148,14 +214,16 @@ def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | No
     evals.sort(key=lambda row: row["env_steps"])
     config = json.loads((path / "config.json").read_text())
     sweep_path = path / "sweep.json"
-    label = json.loads(sweep_path.read_text())["label"] if sweep_path.exists() else config["train"]["algo"]
+    sweep = json.loads(sweep_path.read_text()) if sweep_path.exists() else None
+    label = sweep["label"] if sweep is not None else config["train"]["algo"]
     label = " ".join([label, *(f"{key}={config_value(config, key, path)}" for key in label_by)])
     train = config["train"]
     budget = train["env_steps"] if max_env_steps is None else min(train["env_steps"], max_env_steps)
     return Run(path=path, task=train["task"], label=label, seed=train["seed"], env_steps=budget,
                eval_every=train["eval_every"], eval_episodes=train["eval_episodes"],
                steps=np.array([row["env_steps"] for row in evals], dtype=float),
-               success=np.array([row[key] for row in evals], dtype=float))
+               success=np.array([row[key] for row in evals], dtype=float),
+               provenance=run_provenance(path, config, sweep))
 
 
 def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
@@ -303,7 +371,8 @@ def markdown(report: dict) -> str:
     """report.md: one table per task with its plot."""
     header = ["label", "seeds", "start", "final ± 95% CI", f"final IQM [95% CI] ({MIN_IQM_SEEDS}+ seeds)",
               *(f"steps to {t:.0%} (seeds)" for t in THRESHOLDS), "dip", "env steps", "eval episodes"]
-    lines = [f"# {report['title']}", "", f"Evaluation read: `{report['metric']}/success_rate`.", ""]
+    lines = [f"# {report['title']}", "", f"Evaluation read: `{report['metric']}/success_rate`.", "",
+             provenance_line(report["provenance"]), ""]
     for task, entry in report["tasks"].items():
         lines += [f"## {task}", "", f"![{task}]({entry['plot']})", "",
                   "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -338,9 +407,10 @@ def build_report(paths: list[Path | str], out: Path | str = "report", title: str
     out.mkdir(parents=True, exist_ok=True)
     report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps,
               "metric": metric, "tasks": {}}
-    every = [run.path for labels in groups.values() for runs in labels.values() for run in runs]
-    root = Path(os.path.commonpath(every)) if len(every) > 1 else every[0].parent
+    every = [run for labels in groups.values() for runs in labels.values() for run in runs]
+    root = Path(os.path.commonpath([run.path for run in every])) if len(every) > 1 else every[0].path.parent
     report["runs_root"] = root.name  # runs are named relative to it
+    report["provenance"] = report_provenance(every, root)
     for task, labels in groups.items():
         summaries = {label: summarize(runs, root) for label, runs in labels.items()}
         plot = plot_task(task, summaries, out / f"{task}.png", title)

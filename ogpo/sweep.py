@@ -76,6 +76,8 @@ class Grid:
     """An existing BC run per task, used instead of building SWEEP_DIR/<task>/bc."""
     only_variants: list[str] | None = None
     """Run only these variants (`base`: the runs without a variant); None runs them all."""
+    grid_file: str | None = None
+    """The --grid file, as given (recorded in each run's sweep.json); None: flags only."""
 
 
 @dataclass
@@ -86,6 +88,8 @@ class RunSpec:
     seed: int
     overrides: dict[str, Any]
     """The grid's overrides, then the variant's."""
+    grid_file: str | None = None
+    """The grid file the sweep read (None: flags only)."""
 
     @property
     def label(self) -> str:
@@ -97,7 +101,7 @@ class RunSpec:
     def record(self) -> dict:
         """The run's sweep.json."""
         return {"task": self.task, "method": self.method, "variant": self.variant, "seed": self.seed,
-                "label": self.label, "overrides": self.overrides}
+                "label": self.label, "overrides": self.overrides, "grid_file": self.grid_file}
 
     def describe(self) -> str:
         return f"{self.task} {self.label} seed{self.seed}"
@@ -165,6 +169,7 @@ def grid_from_args(args: argparse.Namespace) -> Grid:
         variants=[parse_variant(name, table) for name, table in data.get("variants", {}).items()],
         bc={task: Path(path) for task, path in bc.items()},
         only_variants=list(args.variants) if args.variants else None,
+        grid_file=args.grid,
     )
 
 
@@ -179,7 +184,8 @@ def expand(grid: Grid) -> list[RunSpec]:
             for variant in variants:
                 for seed in dict.fromkeys(grid.seeds):
                     overrides = {**grid.overrides, **(variant.overrides if variant else {})}
-                    specs.append(RunSpec(task, algo, variant.name if variant else None, int(seed), overrides))
+                    specs.append(RunSpec(task, algo, variant.name if variant else None, int(seed), overrides,
+                                         grid.grid_file))
     return specs
 
 

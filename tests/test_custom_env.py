@@ -10,8 +10,9 @@ import torch
 
 import ogpo
 from ogpo import OGPOError
+from ogpo.cli import main
 from ogpo.data.demoset import DemoSet
-from ogpo.envs.registry import Task, get_task
+from ogpo.envs.registry import GymTaskEnv, Task, get_task
 
 SMALL = {"policy.hidden_dim": 32, "policy.num_layers": 2, "critic.hidden_dim": 32, "critic.num_layers": 2,
          "pretrain.max_steps": 300, "pretrain.eval_every": 300, "pretrain.eval_episodes": 4,
@@ -49,6 +50,8 @@ class Reach(gymnasium.Env):
 gymnasium.register("OgpoTestReach-v0", entry_point=Reach, max_episode_steps=60)
 gymnasium.register("OgpoTestSilent-v0", entry_point=lambda: Reach(success_key=""), max_episode_steps=60)
 gymnasium.register("OgpoTestDict-v0", entry_point=lambda: gymnasium.wrappers.TimeLimit(DictObs(), 10))
+gymnasium.register("OgpoTestNoLimit-v0", entry_point=Reach)
+gymnasium.register("OgpoTestOwnLimit-v0", entry_point=lambda: gymnasium.wrappers.TimeLimit(Reach(), 25))
 
 
 class DictObs(Reach):
@@ -108,10 +111,41 @@ def test_own_env_errors_name_the_fix():
         get_task("test_custom_env:nothing")
     with pytest.raises(OGPOError, match="returned DemoSet, not an ogpo.envs.registry.Task"):
         get_task("test_custom_env:reach_demos")
-    env = get_task("gym:OgpoTestSilent-v0").make_env()
+    # An env without a success key is refused when the task resolves (`ogpo config`, before any run) ...
+    with pytest.raises(OGPOError, match="'OgpoTestSilent-v0' reports no success signal.*none of success, is_success"):
+        get_task("gym:OgpoTestSilent-v0")
+    # ... and one that stops reporting it later, at that step.
+    env = GymTaskEnv("OgpoTestSilent-v0")
     env.reset(seed=0)
     with pytest.raises(OGPOError, match="reports no success signal.*none of success, is_success"):
         env.step(np.zeros(2, np.float32))
+
+
+def test_gym_task_needs_an_episode_limit_and_takes_the_one_it_has():
+    with pytest.raises(OGPOError, match=r"'OgpoTestNoLimit-v0' has no episode limit .*max_episode_steps=N") as err:
+        get_task("gym:OgpoTestNoLimit-v0")
+    assert "\n" not in str(err.value)  # one line
+    assert get_task("gym:OgpoTestOwnLimit-v0").max_episode_steps == 25  # a TimeLimit the entry point adds
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--task", "gym:OgpoTestSilent-v0"], "'OgpoTestSilent-v0' reports no success signal: its step info has no keys"),
+    (["--task", "gym:OgpoTestNoLimit-v0"], "'OgpoTestNoLimit-v0' has no episode limit"),
+    (["--policy.network", "test_custom_env:residual_velocty"],
+     "policy.network 'test_custom_env:residual_velocty': cannot import 'residual_velocty' from module 'test_custom_env'"),
+    (["--policy.network", "test_custom_env"], "policy.network 'test_custom_env' is not of the form package.module:name"),
+    (["--policy.network", "test_custom_env:SMALL"], "policy.network 'test_custom_env:SMALL' names a dict, not a function"),
+])
+def test_config_refuses_a_bad_env_or_network_before_anything_runs(argv, message, capsys):
+    assert main(["config", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1  # one line: `ogpo: error: ...`
+
+
+def test_config_resolves_a_network_and_a_gym_task(capsys):
+    assert main(["config", "--task", "gym:OgpoTestReach-v0", "--policy.network", "test_custom_env:residual_velocity"]) == 0
+    out = capsys.readouterr().out
+    assert 'task = "gym:OgpoTestReach-v0"' in out and 'network = "test_custom_env:residual_velocity"' in out
 
 
 class ResidualVelocity(torch.nn.Module):

@@ -1,31 +1,48 @@
 """`ogpo.load_policy` / `ogpo export`: a policy users take home acts in env units, round-trips through an export
-with identical actions, loads with safetensors' own `load_model`, and refuses exports from a newer format."""
+with identical actions, loads with safetensors' own `load_model`, and refuses exports from a newer format. An
+export holds only the networks acting reads, for every method; `Policy.step` keeps one chunk queue per env, so a
+vector env that resets one env re-plans that env only; `ogpo eval --mode acting` evaluates the acting rule."""
 
 from __future__ import annotations
 
 import json
 
+import gymnasium
 import numpy as np
 import pytest
-from safetensors.torch import load_model
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_model, save_model
+from torch import nn
 
 import ogpo
 from ogpo import OGPOError
+from ogpo.algos import ALGORITHMS, make_algorithm
 from ogpo.cli import main
 from ogpo.config import build_config
-from ogpo.deploy import build_networks
+from ogpo.deploy import Policy, _from_checkpoint, acting_networks, build_networks, save_export
 from ogpo.envs.registry import get_task
+from ogpo.normalization import Normalizer
+from ogpo.policies import task_policy
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
+from ogpo.utils import task_metadata
 from test_pipeline import POINTMAZE_SMALL
+
+RUN = {**POINTMAZE_SMALL, "train.env_steps": 600}
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("deploy")
-    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides={**POINTMAZE_SMALL, "train.env_steps": 600})
-    pretrain(cfg, root / "bc", get_task("toy-pointmaze").expert(20, 0), progress=False)
-    finetune(cfg, root / "ft", init_checkpoint=root / "bc", progress=False)
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=RUN)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the tests run (conftest), so `ogpo eval` there reproduces the run's evaluations
+    try:
+        pretrain(cfg, root / "bc", get_task("toy-pointmaze").expert(20, 0), progress=False)
+        finetune(cfg, root / "ft", init_checkpoint=root / "bc", progress=False)
+    finally:
+        torch.set_num_threads(threads)
     return root
 
 
@@ -56,10 +73,64 @@ def test_export_round_trip_gives_identical_actions(runs, tmp_path, name, how):
     config = json.loads((tmp_path / "out" / "config.json").read_text())
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["config.json", "model.safetensors"]
     # safetensors' own loader takes the plain names into freshly built networks
-    networks, _ = build_networks(ogpo.config.RunConfig.from_dict(config["config"]), config["task"], config["kind"], "cpu")
-    missing, unexpected = load_model(networks, str(tmp_path / "out" / "model.safetensors"))
+    networks, algo = build_networks(ogpo.config.RunConfig.from_dict(config["config"]), config["task"], config["kind"],
+                                    "cpu")
+    held = nn.ModuleDict({k: networks[k] for k in config["networks"]})
+    missing, unexpected = load_model(held, str(tmp_path / "out" / "model.safetensors"))
     assert not missing and not unexpected
-    assert config["networks"] == (["policy"] if name == "bc" else list(networks.keys()))
+    assert config["networks"] == (["policy"] if name == "bc" else ["policy", "policy_target", "critic_target"])
+
+
+def test_slim_export_leaves_out_the_online_critic(runs, tmp_path):
+    """OGPO+ acts by best-of-N EMA-actor chunks under the target critic and is evaluated with its online actor:
+    the online critic only learns, so the export leaves it out (and a call to it says so)."""
+    out = ogpo.export_policy(runs / "ft", tmp_path / "slim") / "model.safetensors"
+    with safe_open(str(out), "pt") as f:
+        keys = list(f.keys())
+    assert not [k for k in keys if k.startswith("critic.")] and any(k.startswith("critic_target.") for k in keys)
+    networks, *_ = _from_checkpoint(runs / "ft", "cpu")
+    save_model(networks, str(tmp_path / "every_network.safetensors"))
+    critic_bytes = sum(p.numel() * p.element_size() for p in networks["critic"].parameters())
+    assert critic_bytes > 0 and out.stat().st_size <= (tmp_path / "every_network.safetensors").stat().st_size - critic_bytes
+    policy = ogpo.load_policy(out.parent, how="acting")
+    assert policy.act(np.zeros(4, np.float32)).shape == (4, 2)  # acts (both modes: the round-trip test)
+    with pytest.raises(OGPOError, match="holds no 'critic' network"):
+        policy.algorithm.critic(torch.zeros(1, 4), torch.zeros(1, 8))
+
+
+# Each method, and the settings that change what it acts with.
+EXPORT_CASES = [(name, {}) for name in ALGORITHMS] + [
+    ("ogpo", {"actor.act_best_of_n": 1}), ("ogpo+", {"train.eval_policy": "ema"}), ("qc", {"qc.evaluate": "best_of_n"}),
+    ("expo", {"expo.evaluate": "full"}), ("dsrl", {"dsrl.variant": "na"}),
+    ("ogpo+", {"train.task": "toy-pointmaze-image", "critic.obs": "image"}),  # the critics' own encoders
+    ("ogpo+", {"train.task": "toy-pointmaze-image", "critic.obs": "shared"})]  # the actors' encoders
+
+
+@pytest.mark.parametrize("name, overrides", EXPORT_CASES,
+                         ids=[f"{n}-{'-'.join(f'{k}={v}' for k, v in o.items())}".rstrip("-") for n, o in EXPORT_CASES])
+def test_every_method_exports_only_the_networks_it_acts_with(name, overrides, tmp_path):
+    """An export of each method acts exactly as the method does, in both modes, from fewer networks than it trains
+    with; a network it left out would raise if acting called it (QC ranks by its online critic, so QC keeps it)."""
+    small = {**POINTMAZE_SMALL, "policy.kind": ALGORITHMS[name].policies[0], "critic.num_critics": 2,
+             "dppo.ft_steps": 2, **overrides}
+    cfg = build_config("cpu", task=small.pop("train.task", "toy-pointmaze"), algo=name, overrides=small)
+    task = get_task(cfg.train.task)
+    torch.manual_seed(0)
+    algo = make_algorithm(task_policy(task, cfg.policy), cfg, training=False)
+    networks = nn.ModuleDict(algo.modules())
+    normalizer = Normalizer.from_demos(task.expert(4, 0), -1.0, 1.0)
+    meta = {"task": task_metadata(task), "kind": "finetune"}
+    out = save_export(acting_networks(networks, algo), cfg, normalizer, meta, tmp_path / "export")
+    held = json.loads((out / "config.json").read_text())["networks"]
+    assert set(held) < set(networks)
+    if name == "qc":
+        assert "critic" in held and "critic_target" not in held
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(6, 4)).astype(np.float32)
+    frames = None if task.frames is None else rng.integers(0, 256, (6, *task.frame_shape), dtype=np.uint8)
+    for how in ("eval", "acting"):
+        direct = Policy(algo.policy, algo, cfg, normalizer, meta, how, seed=3).act(obs, frames)
+        np.testing.assert_array_equal(ogpo.load_policy(out, how=how, seed=3).act(obs, frames), direct)
 
 
 def test_step_executes_chunks_action_by_action(runs):
@@ -72,6 +143,89 @@ def test_step_executes_chunks_action_by_action(runs):
     assert policy._queue is None
     batch = policy.step(np.zeros((3, 4), np.float32))
     assert batch.shape == (3, 2)
+
+
+def test_step_replans_only_the_envs_whose_episode_starts(runs):
+    """episode_start drops an env's queued actions and re-plans it from this observation; the other envs go on
+    with their chunks and re-plan when theirs are used up, each at its own pace."""
+    policy, reference = ogpo.load_policy(runs / "bc", seed=1), ogpo.load_policy(runs / "bc", seed=1)
+    horizon = policy.horizon
+    obs = np.random.default_rng(0).normal(size=(3, 4)).astype(np.float32)
+    restarted = obs.copy()
+    restarted[1] += 1.0  # env 1's new episode
+    first = reference.act(obs)  # [3, H, A]: what step's first call plans, in the same sampling calls
+    second = reference.act(restarted[[1]])[0]  # env 1's chunk at its new start
+    third = reference.act(obs[[0, 2]])  # envs 0 and 2, once their first chunks are used up
+    np.testing.assert_array_equal(policy.step(obs), first[:, 0])
+    step = policy.step(restarted, episode_start=np.array([False, True, False]))
+    np.testing.assert_array_equal(step, [first[0, 1], second[0], first[2, 1]])
+    for k in range(2, horizon):
+        np.testing.assert_array_equal(policy.step(obs), [first[0, k], second[k - 1], first[2, k]])
+    step = policy.step(obs, episode_start=np.zeros(3, bool))  # nobody starts: envs 0 and 2 run out, env 1 not
+    np.testing.assert_array_equal(step, [third[0, 0], second[horizon - 1], third[1, 0]])
+    with pytest.raises(OGPOError, match="one bool per env"):
+        policy.step(obs, episode_start=[True])
+    with pytest.raises(OGPOError, match="call reset\\(\\) when the number of envs changes"):
+        policy.step(obs[:2])
+
+
+def test_step_drives_a_gymnasium_vector_env_that_resets_envs_one_at_a_time(runs):
+    """The docs' loop: envs with different episode limits auto-reset (SAME_STEP) at different steps; each env
+    re-plans exactly at its episode starts and every horizon steps after them, from its own observation."""
+    limits = (5, 7, 9)
+    envs = gymnasium.vector.SyncVectorEnv(
+        [lambda n=n: gymnasium.wrappers.TimeLimit(get_task("toy-pointmaze").make_env(), n) for n in limits],
+        autoreset_mode=gymnasium.vector.AutoresetMode.SAME_STEP)
+    policy = ogpo.load_policy(runs / "ft", seed=0)
+    planned = []
+    act = policy.act
+    policy.act = lambda o, f=None: planned.append(o) or act(o, f)  # records each re-planning call's observations
+    obs, _ = envs.reset(seed=0)
+    since_start, starting, replans = np.zeros(3, int), np.ones(3, bool), 0
+    for _ in range(20):
+        planned.clear()
+        actions = policy.step(obs, episode_start=starting)
+        due = since_start % policy.horizon == 0
+        assert [o.tolist() for o in planned] == ([obs[due].tolist()] if due.any() else [])  # those due, in one call
+        replans += due.sum()
+        next_obs, _, terminated, truncated, _ = envs.step(actions)
+        starting = terminated | truncated
+        since_start = np.where(starting, 0, since_start + 1)
+        obs = next_obs
+    envs.close()
+    assert replans > 20 * len(limits) / policy.horizon  # episode starts re-planned envs off the chunk cadence
+
+
+def test_to_moves_the_policy_and_returns_it(runs, device):
+    policy, twin = ogpo.load_policy(runs / "ft", how="acting", seed=2), ogpo.load_policy(runs / "ft", how="acting", seed=2)
+    assert policy.to(device) is policy and twin.to(device) is twin and policy.device == torch.device(device)
+    assert {p.device.type for m in policy._networks for p in m.parameters()} == {torch.device(device).type}
+    obs = np.random.default_rng(0).normal(size=(5, 4)).astype(np.float32)
+    chunk = policy.act(obs)
+    assert isinstance(chunk, np.ndarray) and chunk.shape == (5, 4, 2)
+    np.testing.assert_allclose(chunk, twin.act(obs))  # reproducible after the move: the same seed, the same draws
+    policy.step(obs)
+    assert policy.to("cpu").step(obs).shape == (5, 2)  # the queue survives a move
+
+
+@pytest.mark.parametrize("mode, metric", [("acting", "eval_acting"), ("ode", "eval")])
+def test_eval_reproduces_the_runs_final_evaluation_of_each_rule(runs, capsys, mode, metric):
+    """`ogpo eval --mode acting` is the evaluation fine-tuning logs as eval_acting/* (the rollout acting rule),
+    `--mode ode` the one it logs as eval/*: at the run's own seed and episodes they give its final numbers."""
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=RUN)
+    final = [r for r in map(json.loads, (runs / "ft" / "metrics.jsonl").read_text().splitlines())
+             if f"{metric}/success_rate" in r][-1]
+    assert main(["eval", "--checkpoint", str(runs / "ft"), "--mode", mode, "--episodes", str(cfg.train.eval_episodes),
+                 "--envs", str(cfg.train.eval_envs), "--seed", str(cfg.train.seed + 1)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["mode"] == mode and out["checkpoint"].endswith(str(final["env_steps"]))
+    assert (out["success_rate"], out["episodes"], out["return"], out["length"]) == tuple(
+        final[f"{metric}/{k}"] for k in ("success_rate", "episodes", "return", "length"))
+
+
+def test_eval_acting_refuses_a_bc_checkpoint(runs, capsys):
+    assert main(["eval", "--checkpoint", str(runs / "bc"), "--mode", "acting", "--episodes", "2"]) == 2
+    assert "has no acting rule" in capsys.readouterr().err
 
 
 def test_bad_inputs_name_the_problem(runs, tmp_path):

@@ -159,3 +159,30 @@ def test_cli_page_shows_every_subcommand_and_each_command_parses():
         assert_parses(argv, "docs/cli.md")
     shown = {argv[0] for argv in commands}
     assert shown == subcommands(), f"docs/cli.md shows no example of: {', '.join(sorted(subcommands() - shown))}"
+
+
+PUBLIC = {"load_policy", "export_policy", "Policy", "pretrain", "finetune", "demo", "generate_demos", "get_task"}
+
+
+def test_the_public_names_are_listed_and_each_says_what_it_takes_and_returns():
+    """`dir(ogpo)`, `help(ogpo)` and IDEs see the lazily imported names (dir() without importing torch); every
+    public function and class documents each of its arguments, its return value and an example."""
+    import inspect
+    import pydoc
+    import subprocess
+    import sys
+
+    import ogpo
+
+    assert PUBLIC <= set(ogpo.__all__) and set(ogpo.__all__) <= set(dir(ogpo))
+    code = "import sys, ogpo; assert {'load_policy', 'get_task'} <= set(dir(ogpo)) and 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+    text = pydoc.render_doc(ogpo, renderer=pydoc.plaintext)
+    for name in PUBLIC:
+        value = getattr(ogpo, name)
+        assert f"\n    {name}(" in text or f"class {name}" in text, f"help(ogpo) does not show {name}"
+        doc = inspect.getdoc(value) or ""
+        assert "Returns" in doc and "Example:" in doc, f"{name}'s docstring lacks its return value or an example"
+        arguments = inspect.signature(value.__init__ if inspect.isclass(value) else value).parameters
+        undocumented = [a for a in arguments if a != "self" and f"`{a}`" not in doc]
+        assert not undocumented, f"{name}'s docstring does not name its arguments {undocumented}"

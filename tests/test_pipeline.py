@@ -16,7 +16,7 @@ from ogpo.train.checkpoint import load_checkpoint
 from ogpo.train.evaluate import load_acting_policy
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
-from ogpo.train.rundir import RunDir
+from ogpo.train.rundir import SUCCESS_CURVES, RunDir, success_curves
 
 POINTMAZE_SMALL = {
     "pretrain.max_steps": 300, "pretrain.eval_every": 150, "pretrain.eval_episodes": 8, "pretrain.clip_threshold": 0.0,
@@ -168,6 +168,7 @@ def test_run_directory_is_self_describing(tmp_path, pointmaze_bc):
     assert any(k.startswith("actor/") for r in rows for k in r) and any(k.startswith("critic/") for r in rows for k in r)
     assert list(tmp_path.glob("events.out.tfevents.*"))
     assert (tmp_path / "success_vs_env_steps.png").stat().st_size > 1000
+    assert set(success_curves(rows, "env_steps")) == {label for _, label in SUCCESS_CURVES}  # both rules, labelled
     latest = tmp_path / "checkpoints" / (tmp_path / "checkpoints" / "latest").read_text()
     assert {"policy.safetensors", "critic.safetensors", "algo.safetensors", "buffer.safetensors", "meta.json"} <= {
         p.name for p in latest.iterdir()}
@@ -325,6 +326,27 @@ def test_help_shows_the_defaults_that_apply_for_the_given_task_and_algo():
     lift = help_text("--task", "lift", "--algo", "dppo")
     assert "(default paper: 5.0, cpu: 5.0 for task lift, algo dppo)" in lift  # the task's success bonus
     assert "Critic updates per environment step. (default paper: 1.0, cpu: 1.0 for task lift, algo dppo)" in lift
+
+
+def test_method_lists_in_the_help_come_from_the_registry(monkeypatch, capsys):
+    """`--algo` and `--train.algo` list ogpo/algos' registry when the help is shown (a method registered there
+    appears), and building the parser does not import it (it imports torch)."""
+    import subprocess
+    import sys
+
+    from ogpo.algos import ALGORITHMS, OGPO, AlgoInfo
+    from ogpo.config import ALGO_PRESETS, CHOICES
+
+    assert set(ALGO_PRESETS) == set(ALGORITHMS) == set(CHOICES["train.algo"])  # what configs accept
+    monkeypatch.setitem(ALGORITHMS, "mine", AlgoInfo(OGPO, "a method registered by a user"))
+    for command in ("finetune", "config"):
+        with pytest.raises(SystemExit):
+            main([command, "--help"])
+        text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, even inside words
+        assert "--train.algoSTRFine-tuningmethod(`ogpoalgos`describeseach).{" + ",".join(ALGORITHMS) + "}" in text
+        assert "describesthem):" + ",".join(ALGORITHMS) in text  # --algo
+    code = "import sys; from ogpo.cli import build_parser; build_parser(['finetune']); assert 'ogpo.algos' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
 
 
 def test_config_prints_resolved_toml_that_config_reads_back(tmp_path, capsys):

@@ -2,10 +2,12 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import ogpo
 from ogpo import OGPOError
 from ogpo.cli import main
 from ogpo.config import build_config
@@ -30,10 +32,12 @@ SEED_A = ((0, 0.4), (2005, 0.2), (4021, 0.5), (6010, 0.8), (8003, 0.9))
 SEED_B = ((0, 0.4), (1990, 0.2), (3990, 0.5), (6000, 0.8), (8000, 0.8))
 
 
-def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None):
-    """A fine-tuning run directory in the layout RunDir writes: config.json, metrics.jsonl (+ sweep.json)."""
+def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None, preset="cpu", commits=None,
+              grid_file=None):
+    """A fine-tuning run directory in the layout RunDir writes: config.json, metrics.jsonl (+ sweep.json, with
+    `grid_file`; + provenance.json with `commits`)."""
     overrides = {"train.seed": seed, "train.eval_every": 2000, "train.env_steps": 8000, **(overrides or {})}
-    cfg = build_config("cpu", task="toy-pointmaze", algo=algo, overrides=overrides)
+    cfg = build_config(preset, task="toy-pointmaze", algo=algo, overrides=overrides)
     path.mkdir(parents=True)
     (path / "config.json").write_text(json.dumps(cfg.to_dict()))
     rows = [{"phase": "critic_pretrain", "env_steps": 0, "time_s": 0.1, "critic/loss": 1.0}]
@@ -45,7 +49,10 @@ def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None):
     (path / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     if sweep is not None:
         (path / "sweep.json").write_text(json.dumps({"task": "toy-pointmaze", "method": algo, "seed": seed,
-                                                     "label": sweep, "overrides": overrides}))
+                                                     "label": sweep, "grid_file": grid_file,
+                                                     "overrides": {k: v for k, v in overrides.items() if k != "train.seed"}}))
+    if commits is not None:
+        (path / "provenance.json").write_text(json.dumps({"ogpo_version": "0.1.0", "commits": commits}))
     return path
 
 
@@ -205,3 +212,59 @@ def test_legend_labels_keep_only_the_words_that_differ():
     assert legend_labels(labels) == ["ogpo+ actor.lr=0.0001", "ogpo+ actor.lr=1e-05", "ogpo actor.lr=0.0001"]
     assert legend_labels(["ogpo+ actor.lr=0.0001"]) == ["ogpo+ actor.lr=0.0001"]  # one line keeps its whole label
     assert legend_labels(["ogpo+", "ogpo+ x=1"]) == ["ogpo+", "x=1"]
+
+
+def test_report_records_the_commit_grid_preset_and_overrides_the_runs_came_from(tmp_path):
+    from ogpo.report import build_report
+
+    a, b = "a" * 40, "b" * 40 + "+dirty"
+    sweep = {"sweep": "ogpo+", "grid_file": "grids/toy.toml", "overrides": {"actor.lr": 1e-4}, "commits": [a]}
+    for seed in (0, 1):
+        write_run(tmp_path / "sweep" / f"seed{seed}", SEED_A, seed=seed, **sweep)
+    report, text = build_report([tmp_path / "sweep"], tmp_path / "one")
+    overrides = {"train.eval_every": 2000, "train.env_steps": 8000, "actor.lr": 1e-4}  # the sweep's, seed aside
+    assert report["provenance"] == {"commit": a, "grid_file": "grids/toy.toml", "preset": "cpu", "overrides": overrides}
+    assert json.loads((tmp_path / "one" / "report.json").read_text())["provenance"] == report["provenance"]
+    assert (f"Provenance: commit `{a[:12]}`, grid `grids/toy.toml`, preset `cpu`, overrides "
+            "`train.eval_every=2000, train.env_steps=8000, actor.lr=0.0001`.") in text.splitlines()
+
+    # Runs that disagree: another commit (resumed under a third one), the paper preset, no sweep, none recorded.
+    write_run(tmp_path / "other" / "resumed", SEED_B, seed=2, commits=[b, a])
+    write_run(tmp_path / "other" / "paper", SEED_B, seed=3, preset="paper", commits=[b])
+    write_run(tmp_path / "other" / "old", SEED_B, seed=4)  # written before runs recorded their commit
+    report, text = build_report([tmp_path], tmp_path / "all")
+    provenance = report["provenance"]
+    assert provenance["commit"] == [{"value": a, "runs": ["sweep/seed0", "sweep/seed1"]},
+                                    {"value": f"{b}, {a}", "runs": ["other/resumed"]},
+                                    {"value": b, "runs": ["other/paper"]}, {"value": None, "runs": ["other/old"]}]
+    assert provenance["preset"] == [{"value": "cpu", "runs": ["sweep/seed0", "sweep/seed1", "other/resumed",
+                                                               "other/old"]}, {"value": "paper", "runs": ["other/paper"]}]
+    assert provenance["grid_file"] == [{"value": "grids/toy.toml", "runs": ["sweep/seed0", "sweep/seed1"]},
+                                       {"value": "", "runs": ["other/resumed", "other/paper", "other/old"]}]
+    line = next(line for line in text.splitlines() if line.startswith("Provenance: "))
+    assert (f"commit `{a[:12]}` (2 runs); `{b[:12]}+dirty`, `{a[:12]}` (1 run); `{b[:12]}+dirty` (1 run); "
+            "not recorded (1 run)") in line
+    assert "preset `cpu` (4 runs); `paper` (1 run)" in line and "grid `grids/toy.toml` (2 runs); none (3 runs)" in line
+    assert "not recorded (3 runs)" in line  # no sweep: the overrides of a plain run are not recorded
+
+
+def test_runs_record_the_commit_they_were_trained_under(tmp_path, monkeypatch):
+    """RunDir writes provenance.json at a run's start; a resume under other code adds its commit."""
+    import subprocess
+
+    from ogpo.train import rundir
+    from ogpo.train.rundir import RunDir, read_provenance, source_commit
+
+    cfg = build_config("cpu", task="toy-pointmaze")
+    RunDir(tmp_path / "run", cfg).close()
+    commit = source_commit()
+    assert read_provenance(tmp_path / "run") == {"ogpo_version": ogpo.__version__, "commits": [commit] if commit else []}
+    if commit is not None:  # ogpo runs from its git checkout here: the commit is HEAD's
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(ogpo.__file__).parent).stdout.strip()
+        assert commit in (head, f"{head}+dirty")
+    monkeypatch.setattr(rundir, "source_commit", lambda: "c" * 40)
+    RunDir(tmp_path / "run", cfg, resume=True).close()
+    RunDir(tmp_path / "run", cfg, resume=True).close()  # the same code again: no second entry
+    assert read_provenance(tmp_path / "run")["commits"] == [*([commit] if commit else []), "c" * 40]
+    assert read_provenance(tmp_path) is None

@@ -184,3 +184,60 @@ def test_every_task_runs_a_chunked_episode_with_exact_step_counts(name: str) -> 
         assert finished[0].ret == -30.0  # -1 per step until success
     finally:
         vec.close()
+
+
+def _robosuite_rollout(name: str, controller: str, monkeypatch, steps: int = 40) -> tuple[list[np.ndarray], bool]:
+    """Observations, rewards and MuJoCo states of two seeded episodes of random actions in robosuite env `name`,
+    run with OGPO_ROBOSUITE_CONTROLLER=`controller`, and whether the fast substeps were installed."""
+    from ogpo.envs import robosuite_control
+    from ogpo.envs.robomimic import make_robosuite_env
+
+    monkeypatch.setenv(robosuite_control.CONTROLLER_ENV_VAR, controller)
+    env = make_robosuite_env(default_env_args(name))
+    installed = robosuite_control.installed(env)
+    actions = np.random.default_rng(0).uniform(-1, 1, (2, steps, env.action_dim))
+    record = []
+    for episode in range(2):
+        env.rng.bit_generator.state = np.random.default_rng(episode).bit_generator.state
+        record.extend(np.ravel(value) for value in env.reset().values())
+        for action in actions[episode]:
+            obs, reward, _, _ = env.step(action)
+            record.extend([*(np.ravel(value) for value in obs.values()), np.array([reward])])
+        record.extend([env.sim.data.qpos.copy(), env.sim.data.qvel.copy(), env.sim.data.ctrl.copy()])
+    return record, installed
+
+
+@pytest.mark.parametrize("name", ["can", "transport"])  # one robot, and two robots with an arm each
+def test_fast_control_substeps_are_bit_identical_to_robosuites(name: str, monkeypatch) -> None:
+    slow, slow_installed = _robosuite_rollout(name, "robosuite", monkeypatch)
+    fast, fast_installed = _robosuite_rollout(name, "fast", monkeypatch)
+    assert fast_installed and not slow_installed
+    assert len(slow) == len(fast)
+    assert all(np.array_equal(a, b) for a, b in zip(slow, fast))
+
+
+def test_scripted_expert_is_unchanged_by_the_fast_control_substeps(monkeypatch) -> None:
+    from ogpo.envs import robosuite_control
+    from ogpo.envs.robosuite_experts import expert_demos
+
+    demos = {}
+    for controller in ("robosuite", "fast"):
+        monkeypatch.setenv(robosuite_control.CONTROLLER_ENV_VAR, controller)
+        demos[controller] = expert_demos("can", 1, seed=3)
+    assert demos["fast"].success.all()
+    for field in ("observations", "actions", "rewards", "episode_ends", "success", "sim_states"):
+        assert np.array_equal(getattr(demos["robosuite"], field), getattr(demos["fast"], field)), field
+
+
+def test_fast_control_substeps_decline_what_they_do_not_reproduce(monkeypatch) -> None:
+    from ogpo.envs import robosuite_control
+    from ogpo.envs.robomimic import make_robosuite_env
+
+    args = default_env_args("lift")
+    args["env_kwargs"]["lite_physics"] = False
+    env = make_robosuite_env(args)
+    assert "lite_physics" in robosuite_control.unsupported_reason(env)
+    assert not robosuite_control.install(env)
+    monkeypatch.setenv(robosuite_control.CONTROLLER_ENV_VAR, "quick")
+    with pytest.raises(ValueError, match="OGPO_ROBOSUITE_CONTROLLER='quick'"):
+        make_robosuite_env(default_env_args("lift"))

@@ -397,3 +397,20 @@ def test_cuda_runs_request_a_share_of_a_gpu_from_ray(tmp_path, monkeypatch, caps
     assert requested == [{"num_cpus": 1, "num_gpus": 0.25}] * 3  # the BC start and both runs
     requested.clear()
     assert main([*args, "--gpus-per-run", "1"]) == 2 and {r["num_gpus"] for r in requested} == {1.0}
+
+
+def test_each_run_records_the_grid_file_it_came_from(tmp_path):
+    """sweep.json names the --grid file as given (what `ogpo report` prints as the runs' provenance)."""
+    from ogpo.cli import build_parser
+    from ogpo.sweep import expand, grid_from_args
+
+    (tmp_path / "grid.toml").write_text(GRID)
+
+    def records(argv):
+        return [spec.record() for spec in expand(grid_from_args(build_parser(argv).parse_args(argv)))]
+
+    from_file = records(sweep_args(tmp_path / "grid.toml", tmp_path / "out"))
+    assert len(from_file) == len(RUNS) and {r["grid_file"] for r in from_file} == {str(tmp_path / "grid.toml")}
+    assert from_file[0]["overrides"] == {**SMALL, "calql.critic_pretrain_steps": "20"}  # [set] and --set
+    flags_only = records(["sweep", "--tasks", "toy-bimodal", "--algos", "ogpo+", "--out", str(tmp_path / "out")])
+    assert [r["grid_file"] for r in flags_only] == [None]

@@ -164,6 +164,18 @@ class Algorithm:
             return self
         return self.policy if self.cfg.train.eval_policy == "online" else self.policy_target
 
+    def acting_modules(self) -> tuple[str, ...]:
+        """The networks (names of `modules()`) that `act` (the rollout acting rule) and `evaluation_policy()` read:
+        what a policy export keeps (deploy.py). Here the EMA policy, with the target critic when best-of-N ranks
+        its samples, and the evaluated GCP; the online critic only learns. A method that acts through more than a
+        GCP names its own (without that, all of them)."""
+        if not self.acts_with_policy_target:
+            return tuple(self.modules())
+        used = {"policy_target", "policy" if self.cfg.train.eval_policy == "online" else "policy_target"}
+        if self.cfg.actor.act_best_of_n > 1:
+            used.add("critic_target")
+        return tuple(name for name in self.modules() if name in used)
+
     def observe(self, chunk: "ChunkSteps", replay: ReplayBuffer | None = None) -> None:
         """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
         learn from the replay buffer instead and ignore it. On-policy methods (DPPO) keep their rollouts here."""

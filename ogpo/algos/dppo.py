@@ -197,6 +197,9 @@ class DPPO(Algorithm):
         """Evaluation: the same composite policy as `act`, without touching the rollout."""
         return self.sample_latents(obs, mode, generator)[:, -1].clamp(-1.0, 1.0)
 
+    def acting_modules(self) -> tuple[str, ...]:
+        return tuple(name for name in self.modules() if name != "value")  # V(s) only trains the policy
+
     # ---------------------------------------------------------------------------------------------------- rollout
 
     def _clear_rollout(self) -> None:

@@ -89,6 +89,9 @@ class DSRL(OffPolicyBaseline):
             self._pending = (obs.detach().clone(), noise.clone())
         return self.steer(obs, noise)
 
+    def acting_modules(self) -> tuple[str, ...]:
+        return ("policy", "noise_policy")  # the frozen GCP steered by the noise policy, acting and evaluated
+
     def observe(self, chunk, replay: ReplayBuffer | None = None) -> None:
         """Noise variant: store each stepping env's executed chunk as one noise-space transition; its next state is
         the replay buffer's (normalised) next observation of the chunk's last step."""

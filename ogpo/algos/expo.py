@@ -85,6 +85,9 @@ class EXPO(OffPolicyBaseline):
     def evaluation_policy(self):
         return self.policy_target if self.cfg.expo.evaluate == "base" else self
 
+    def acting_modules(self) -> tuple[str, ...]:
+        return ("policy_target", "critic_target", "edit_policy")  # EMA base, its edits, ranked by the target critic
+
     def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
         c = self.cfg.critic
         actions = self.select(next_obs, self.candidates(self.policy_target, next_obs, c.target_sample_mode))

@@ -56,6 +56,9 @@ class QC(OffPolicyBaseline):
     def evaluation_policy(self):
         return self.policy if self.cfg.qc.evaluate == "bc" else self
 
+    def acting_modules(self) -> tuple[str, ...]:
+        return ("policy", "critic")  # best-of-N of the BC actor under the online critic; evaluation: that actor
+
     def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
         actions = self.best_of_n(next_obs, self.critic)
         return self.critic_target(next_obs, actions), self.cfg.critic.target_aggregation

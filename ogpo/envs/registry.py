@@ -11,7 +11,6 @@ graded `info["score"]` (Push-T: the block's coverage of the goal); evaluation lo
 from __future__ import annotations
 
 import functools
-import importlib
 from dataclasses import dataclass, field, replace
 from typing import Callable
 
@@ -150,10 +149,24 @@ def _load_suites() -> None:
 
 
 def get_task(name: str) -> Task:
-    """A registered task, or a task spec: `gym:<id>` (any registered gymnasium env with flat Box spaces;
-    `gym:package.module:Env-v0` imports the package first, as gymnasium.make does) or `package.module:factory` (a
-    function returning a `Task`). A spec resolves the same way wherever it is read again (checkpoints, sweeps'
-    workers), because the resolved task keeps the spec as its name."""
+    """A task by name: a registered one (`ogpo tasks` lists them), or a spec that resolves the same way wherever
+    it is read again (checkpoints, sweeps' workers), because the resolved task keeps the spec as its name.
+
+    Arguments: `name` a registered name such as "cube-single"; `gym:<id>`, any registered gymnasium env with
+    flat Box spaces, an episode limit (`max_episode_steps`, or a `TimeLimit` its entry point adds) and a success
+    key in its step info (`gym:package.module:Env-v0` imports the package first, as gymnasium.make does); or
+    `package.module:factory`, a function returning a `Task`.
+
+    Returns the `Task`: `obs_dim`, `act_dim`, `max_episode_steps`, `make_env()`, the action bounds, the scripted
+    `expert` if any, and the rest of its fields (`ogpo/envs/registry.py`). An unknown name or a spec that does
+    not resolve raises OGPOError saying why.
+
+    Example:
+
+        task = ogpo.get_task("toy-pointmaze")
+        env = task.make_env()
+        obs, _ = env.reset(seed=0)
+    """
     _load_suites()
     if name not in _REGISTRY and ":" in name:
         _REGISTRY[name] = _task_from_spec(name)
@@ -165,6 +178,30 @@ def get_task(name: str) -> Task:
 
 SUCCESS_KEYS = ("success", "is_success")
 """info keys a gymnasium env may report success under (`gym:` tasks)."""
+
+
+def success_key(env_id: str, info: dict) -> str:
+    """The first of SUCCESS_KEYS in a gymnasium env's step `info`; an OGPOError naming the keys it has if none."""
+    key = next((k for k in SUCCESS_KEYS if k in info), None)
+    if key is None:
+        raise OGPOError(f"gymnasium env {env_id!r} reports no success signal: its step info has "
+                        f"{', '.join(sorted(info)) or 'no keys'}, none of {', '.join(SUCCESS_KEYS)}; return "
+                        f"info['success'] from the env (or a wrapper), or register a Task with package.module:factory")
+    return key
+
+
+def episode_limit(env) -> int | None:
+    """A made gymnasium env's episode limit: its spec's `max_episode_steps`, or that of a `TimeLimit` wrapper its
+    entry point adds; None if it has neither."""
+    import gymnasium
+
+    if env.spec is not None and env.spec.max_episode_steps:
+        return int(env.spec.max_episode_steps)
+    while isinstance(env, gymnasium.Wrapper):
+        if isinstance(env, gymnasium.wrappers.TimeLimit):
+            return int(env._max_episode_steps)
+        env = env.env
+    return None
 
 
 class GymTaskEnv:
@@ -184,12 +221,7 @@ class GymTaskEnv:
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        key = next((k for k in SUCCESS_KEYS if k in info), None)
-        if key is None:
-            raise OGPOError(f"gymnasium env {self.env_id!r} reports no success signal: its step info has "
-                            f"{', '.join(sorted(info)) or 'no keys'}, none of {', '.join(SUCCESS_KEYS)}; return "
-                            f"info['success'] from the env (or a wrapper), or register a Task with "
-                            f"package.module:factory")
+        key = success_key(self.env_id, info)
         return np.asarray(obs, np.float32), float(reward), bool(terminated), bool(truncated), {**info, "success": bool(info[key])}
 
     def render(self):
@@ -217,7 +249,13 @@ def _gym_task(spec: str) -> Task:
         low, high = env.action_space.low, env.action_space.high
         if not (np.isfinite(low).all() and np.isfinite(high).all()):
             raise OGPOError(f"task {spec!r}: the action space must be bounded (it is {env.action_space})")
-        limit = env.spec.max_episode_steps if env.spec is not None and env.spec.max_episode_steps else 1000
+        limit = episode_limit(env)
+        if limit is None:
+            raise OGPOError(f"task {spec!r}: {env_id!r} has no episode limit (no max_episode_steps, no TimeLimit); "
+                            f"register it with gymnasium.register(..., max_episode_steps=N), or write a Task")
+        # One step from a reset finds the success key now, not at the first env step of a run.
+        env.reset(seed=0)
+        success_key(env_id, env.step(((low + high) / 2).astype(env.action_space.dtype))[4])
     finally:
         env.close()
     return Task(name=spec, suite="gymnasium", obs_dim=int(env.observation_space.shape[0]),
@@ -231,15 +269,13 @@ def _gym_task(spec: str) -> Task:
 def _task_from_spec(spec: str) -> Task:
     if spec.startswith("gym:"):
         return _gym_task(spec)
-    module_name, _, factory_name = spec.rpartition(":")
-    try:
-        factory = getattr(importlib.import_module(module_name), factory_name)
-    except (ImportError, AttributeError) as err:
-        raise OGPOError(f"task {spec!r}: cannot import {factory_name!r} from module {module_name!r} ({err}); the "
-                        f"module must be importable (on PYTHONPATH) and define a function returning a Task") from err
+    from ogpo.config import import_spec
+
+    factory = import_spec(spec, "task", "the module must be importable (on PYTHONPATH) and define a function "
+                                        "returning a Task")
     task = factory()
     if not isinstance(task, Task):
-        raise OGPOError(f"task {spec!r}: {module_name}.{factory_name}() returned {type(task).__name__}, not an "
+        raise OGPOError(f"task {spec!r}: {spec.replace(':', '.')}() returned {type(task).__name__}, not an "
                         f"ogpo.envs.registry.Task")
     return replace(task, name=spec)
 

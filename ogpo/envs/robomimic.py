@@ -29,6 +29,7 @@ import gymnasium
 import numpy as np
 
 from ogpo import OGPOError
+from ogpo.envs import robosuite_control
 from ogpo.envs.frames import image_env
 from ogpo.envs.registry import RENDER_SIZE, FrameSpec, Task, both_presets, get_task, register, with_ogpo_recipe
 
@@ -131,7 +132,9 @@ def make_robosuite_env(env_args: dict, render: bool = False):
                       ignore_done=True, hard_reset=False, seed=0)
         for unused in ("camera_depths", "camera_heights", "camera_widths", "camera_names", "render_camera"):
             kwargs.pop(unused, None)
-        return robosuite.make(env_args["env_name"], robots=robots, **kwargs)
+        env = robosuite.make(env_args["env_name"], robots=robots, **kwargs)
+    robosuite_control.install(env)
+    return env
 
 
 class SimulationUnstable(RuntimeError):

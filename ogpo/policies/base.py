@@ -7,7 +7,6 @@ only ever touches `sample`, `sample_chain`, `chain_log_prob` and `bc_loss`.
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass
 
@@ -16,6 +15,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ogpo import OGPOError
+from ogpo.config import network_factory
 
 
 @dataclass
@@ -266,13 +266,7 @@ def build_network(obs_dim: int, chunk_dim: int, cfg) -> nn.Module:
     """The velocity (flow) or epsilon (diffusion) network: `policy.network`'s factory, or ogpo's ConditionalMLP."""
     if not cfg.network:
         return ConditionalMLP(chunk_dim, obs_dim, cfg.time_embed_dim, cfg.hidden_dim, cfg.num_layers, chunk_dim)
-    module_name, _, factory_name = cfg.network.rpartition(":")
-    try:
-        factory = getattr(importlib.import_module(module_name), factory_name)
-    except (ImportError, AttributeError, ValueError) as err:
-        raise OGPOError(f"policy.network {cfg.network!r}: cannot import {factory_name!r} from {module_name!r} ({err}); "
-                        f"give package.module:factory, importable on PYTHONPATH") from err
-    net = factory(obs_dim, chunk_dim, cfg)
+    net = network_factory(cfg.network)(obs_dim, chunk_dim, cfg)
     if not isinstance(net, nn.Module):
         raise OGPOError(f"policy.network {cfg.network!r} returned {type(net).__name__}, not a torch.nn.Module")
     return UserNetwork(net)

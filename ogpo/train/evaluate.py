@@ -127,16 +127,44 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
     }
 
 
+ACTING_RULE_MODE = "sde"
+"""Rollouts act by SDE chunks of the method's acting rule (`Algorithm.act`), so it is evaluated so too."""
+
+
+def evaluate_acting_rule(task: Task, algo: Algorithm, normalizer: Normalizer, episodes: int, num_envs: int, seed: int,
+                         device: torch.device | str = "cpu", envs: VecEnv | None = None,
+                         video: VideoRequest | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
+    """`evaluate` of the rollout acting rule: `algo.act` as training rollouts act (OGPO: the best of
+    `actor.act_best_of_n` EMA-actor SDE chunks under the target critic; QC, EXPO: their best-of-N; DSRL, DPPO:
+    the method), rather than the GCP `evaluation_policy()` samples. Fine-tuning logs it as `eval_acting/*`
+    (`as_acting_metrics`), `ogpo eval --mode acting` prints it; the keys returned are `evaluate`'s."""
+    return evaluate(task, algo, normalizer, episodes, num_envs, seed, ACTING_RULE_MODE, device, envs, video=video,
+                    timer=timer, phase="eval/acting")
+
+
+def as_acting_metrics(result: dict[str, float]) -> dict[str, float]:
+    """`evaluate_acting_rule`'s `eval/*` keys as the `eval_acting/*` metrics of a fine-tuning run."""
+    return {key.replace("eval/", "eval_acting/", 1): value for key, value in result.items()}
+
+
 def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers: int = -1, fault_limit: int = 10,
                    fault_window: int = 100, render: bool = False) -> VecEnv:
     return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers, fault_limit, fault_window, render)
 
 
-def load_acting_policy(path, device: torch.device | str = "cpu") -> tuple[GenerativePolicy | Algorithm, Normalizer, dict]:
-    """Rebuild the policy that acts (EMA target after fine-tuning, the BC net after pretraining) from any
-    checkpoint, with its normaliser and metadata; no extra flags needed."""
+def load_acting_policy(path, device: torch.device | str = "cpu",
+                       rule: bool = False) -> tuple[GenerativePolicy | Algorithm, Normalizer, dict]:
+    """Rebuild the policy evaluation samples (the GCP of `train.eval_policy` after fine-tuning, or the method for
+    those evaluated through it; the BC net after pretraining) from any checkpoint, with its normaliser and
+    metadata; no extra flags needed. With `rule`, the whole method of a fine-tuning checkpoint, for
+    `evaluate_acting_rule` (a BC checkpoint has no acting rule: OGPOError)."""
     meta, _ = load_checkpoint(path, groups=())
     acting = meta.get("acting_policy", "policy")
+    if rule:
+        if meta.get("kind") != "finetune":
+            raise OGPOError(f"{path} is a {meta.get('kind', 'BC')} checkpoint: it has no acting rule (that is a "
+                            "fine-tuning method's); evaluate its policy with --mode ode or sde")
+        acting = "algorithm"
     cfg = RunConfig.from_dict(meta["config"])
     algo = None
     task = task_from_metadata(meta["task"])

@@ -33,7 +33,7 @@ from ogpo.normalization import Normalizer
 from ogpo.policies import task_policy
 from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, report_skipped, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
-from ogpo.train.evaluate import ValueProbe, evaluate, make_eval_envs
+from ogpo.train.evaluate import ValueProbe, as_acting_metrics, evaluate, evaluate_acting_rule, make_eval_envs
 from ogpo.critics import aggregate
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
 from ogpo.train.timing import shares
@@ -203,10 +203,9 @@ def finetune(cfg: RunConfig, run_path: Path | str, init_checkpoint: Path | str |
                 and (final or state.env_steps >= state.next_acting_eval)):
             state.next_acting_eval = state.env_steps + t.eval_acting_every
             tick = time.perf_counter()
-            acting = evaluate(task, algo, normalizer, episodes, t.eval_envs, t.seed + 1, "sde", device, eval_envs,
-                              timer=timer, phase="eval/acting")
-            result.update({k.replace("eval/", "eval_acting/"): v for k, v in acting.items()},
-                          **{"time/eval_acting_s": time.perf_counter() - tick})
+            acting = evaluate_acting_rule(task, algo, normalizer, episodes, t.eval_envs, t.seed + 1, device, eval_envs,
+                                          timer=timer)
+            result.update(as_acting_metrics(acting), **{"time/eval_acting_s": time.perf_counter() - tick})
         state.last_eval_steps = state.env_steps
         return run.log("online", state.env_steps, result, time_offset=state.time_s)
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import errno
 import fcntl
+import functools
 import json
 import math
 import os
+import subprocess
 import tempfile
 import time
 import uuid
@@ -55,6 +57,51 @@ def unlock_run(path: Path, handle) -> None:
         del _RUN_LOCKS[path.resolve()]
 
 
+PROVENANCE_FILE = "provenance.json"
+"""RUN/provenance.json: {"ogpo_version", "commits"}: the version the run started with, and the git commits of the
+code that trained it, one more each time a resume runs other code (`source_commit`; empty where ogpo is no git
+checkout)."""
+
+
+@functools.cache
+def source_commit() -> str | None:
+    """The git commit of the ogpo source this process runs, with "+dirty" where tracked files differ from it; None
+    where ogpo is not a git checkout (an installed package, or no git)."""
+    package = Path(__file__).resolve().parents[1]
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(package), *args], capture_output=True, text=True, timeout=30,
+                              check=True).stdout.strip()
+
+    try:
+        git("ls-files", "--error-unmatch", "__init__.py")  # ogpo's own checkout, not a repository around a venv
+        commit = git("rev-parse", "HEAD")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return commit + ("+dirty" if dirty else "")
+
+
+def record_provenance(path: Path) -> None:
+    """Add this process's `source_commit` to `path/provenance.json` (written at a run's start, extended by a
+    resume that runs other code)."""
+    from ogpo import __version__
+
+    file = path / PROVENANCE_FILE
+    record = json.loads(file.read_text()) if file.exists() else {"commits": []}
+    commit = source_commit()
+    if commit is not None and record["commits"][-1:] != [commit]:
+        record["commits"].append(commit)
+    record.setdefault("ogpo_version", __version__)  # the version the run started with
+    write_json_atomic(file, record)
+
+
+def read_provenance(path: Path) -> dict | None:
+    """A run's provenance.json, or None for a run written before runs recorded it."""
+    file = path / PROVENANCE_FILE
+    return json.loads(file.read_text()) if file.exists() else None
+
+
 def to_float(value) -> float:
     return float(value.item() if hasattr(value, "item") else value)
 
@@ -74,6 +121,7 @@ class RunDir:
         self._lock = lock_run(self.path)
         if not resume:
             write_json_atomic(self.path / "config.json", cfg.to_dict())
+        record_provenance(self.path)
         self.num_rows = self._count_rows()
         self._start = time.time()
         self._writer = None
@@ -193,24 +241,38 @@ def open_wandb(path: Path, cfg: RunConfig):
                       config=cfg.to_dict(), mode=wandb_mode())
 
 
+SUCCESS_CURVES = (("eval/success_rate", "online actor (ODE)"), ("eval_acting/success_rate", "acting rule (best-of-N SDE)"))
+"""The success metrics a run's plot draws, and their labels: the two rules OGPO evaluates (`train.eval_acting`)."""
+
+
+def success_curves(rows: list[dict], x_key: str) -> dict[str, list[tuple[float, float]]]:
+    """{label: [(x, success rate), ...]} of each rule of `SUCCESS_CURVES` that `rows` evaluate."""
+    curves = {label: [(r[x_key], r[key]) for r in rows if key in r and x_key in r] for key, label in SUCCESS_CURVES}
+    return {label: points for label, points in curves.items() if points}
+
+
 def plot_success(rows: list[dict], path: Path, x_key: str, title: str) -> Path | None:
-    """Line plot of eval/success_rate against x_key for the evaluation rows; returns the file or None."""
-    points = [(r[x_key], r["eval/success_rate"]) for r in rows if "eval/success_rate" in r and x_key in r]
-    if not points:
+    """Success rate against x_key of each evaluated rule (`success_curves`: the online actor, and the acting rule
+    where the run evaluates it), one labelled line each; returns the file or None when nothing was evaluated."""
+    curves = success_curves(rows, x_key)
+    if not curves:
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    xs, ys = zip(*points)
     episodes = next((r["eval/episodes"] for r in rows if "eval/episodes" in r), None)
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(xs, ys, marker="o")
+    for label, points in curves.items():
+        xs, ys = zip(*points)
+        ax.plot(xs, ys, marker="o", label=label)
     ax.set_xlabel(x_key.replace("_", " "))
     ax.set_ylabel(f"success rate ({int(episodes)} eval episodes)" if episodes else "success rate")
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
+    if len(curves) > 1:
+        ax.legend(loc="lower right")
     ax.set_title(title)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
