@@ -1,0 +1,104 @@
+"""Behaviour fixture for refactors: the metrics rows of short seeded runs of every method on toy-pointmaze, and
+of OGPO+ on cube-single, recorded from the code before a refactor and compared after it
+(`tests/test_regression.py`).
+
+    python tests/regression.py            # rewrite tests/fixtures/regression.json from the current code
+
+Rows keep every logged number except wall-clock ones (`time_s`, `time/*`). Bit for bit on the machine and torch
+build that recorded the fixture (its `platform` entry); elsewhere CPU kernels may round differently, so the
+comparison there allows a relative 1e-3 (`tests/test_regression.py`).
+"""
+from __future__ import annotations
+
+import json
+import platform
+import sys
+from pathlib import Path
+
+FIXTURE = Path(__file__).parent / "fixtures" / "regression.json"
+
+SMALL = {
+    "pretrain.max_steps": 300, "pretrain.eval_every": 100, "pretrain.eval_episodes": 4,
+    "pretrain.clip_threshold": 0.0, "train.warmup_env_steps": 100, "train.checkpoint_every": 100_000,
+    "train.eval_every": 200, "train.eval_episodes": 4, "train.eval_envs": 2, "train.log_every": 100,
+    "train.num_envs": 2, "train.env_workers": 0, "train.compile": "none", "train.precision": "fp32",
+    "policy.hidden_dim": 32, "policy.num_layers": 2, "critic.hidden_dim": 32, "critic.num_layers": 2,
+    "critic.num_critics": 2, "actor.num_states": 4, "actor.group_size": 4, "critic.batch_size": 16,
+    "actor.bc_batch_size": 8, "calql.critic_pretrain_steps": 20, "dppo.rollout_steps": 20, "dppo.batch_size": 32,
+    "dppo.epochs": 2, "qc.best_of_n": 4,
+}
+"""toy-pointmaze runs of a few hundred env steps: every method's update path, a few seconds each."""
+
+POINTMAZE_ENV_STEPS = {"dppo": 400}  # DPPO updates once per rollout of 20 chunks x 2 envs; the others at 300
+CUBE = {"train.env_steps": 1500, "train.warmup_env_steps": 500, "train.eval_every": 1000, "train.eval_episodes": 4,
+        "train.eval_envs": 4, "train.log_every": 250, "train.checkpoint_every": 100_000, "train.env_workers": 0,
+        "train.compile": "none", "train.precision": "fp32", "pretrain.max_steps": 200, "pretrain.eval_every": 100,
+        "pretrain.eval_episodes": 4, "pretrain.clip_threshold": 0.0}
+"""OGPO+ on cube-single at the cpu preset's networks (3x256, 5 critics, 64 states x 8 chains), 1,000 updates'
+worth of env steps."""
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    """Rows without their wall-clock entries."""
+    return [{k: v for k, v in row.items() if k != "time_s" and not k.startswith("time/")} for row in rows]
+
+
+def run_rows(task: str, method: str, overrides: dict, root: Path, demos_count: int) -> list[dict]:
+    """Pretrain a BC start from the task's scripted expert, fine-tune `method` from it; the comparable rows of
+    both, in order."""
+    from ogpo.config import build_config
+    from ogpo.envs.registry import get_task
+    from ogpo.train.online import finetune
+    from ogpo.train.pretrain import pretrain
+
+    demos = get_task(task).expert(demos_count, 0)
+    cfg = build_config("cpu", task=task, algo=method, overrides=overrides)
+    pretrain(cfg, root / "bc", demos, progress=False)
+    finetune(cfg, root / method, init_checkpoint=root / "bc", demos=demos, progress=False)
+    rows = []
+    for part in ("bc", method):
+        rows += [json.loads(line) for line in (root / part / "metrics.jsonl").read_text().splitlines()]
+    return comparable(rows)
+
+
+def pointmaze_overrides(method: str) -> dict:
+    return {**SMALL, "train.env_steps": POINTMAZE_ENV_STEPS.get(method, 300)}
+
+
+def record(root: Path) -> dict:
+    import torch
+
+    from ogpo.algos import ALGORITHMS
+
+    torch.set_num_threads(1)
+    runs = {f"toy-pointmaze/{m}": run_rows("toy-pointmaze", m, pointmaze_overrides(m), root / m, 20) for m in ALGORITHMS}
+    runs["cube-single/ogpo+"] = run_rows("cube-single", "ogpo+", CUBE, root / "cube", 10)
+    return {"platform": platform_id(), "runs": runs}
+
+
+def platform_id() -> dict:
+    import torch
+
+    return {"machine": platform.machine(), "processor": _cpu_model(), "torch": torch.__version__,
+            "python": platform.python_version()}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+if __name__ == "__main__":
+    import tempfile
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    with tempfile.TemporaryDirectory() as tmp:
+        fixture = record(Path(tmp))
+    FIXTURE.parent.mkdir(exist_ok=True)
+    FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+    print(f"wrote {FIXTURE}: {len(fixture['runs'])} runs, {sum(len(r) for r in fixture['runs'].values())} rows")

@@ -1,0 +1,35 @@
+"""The recorded behaviour of every method stays the same (`tests/regression.py` writes the fixture from the code
+before a refactor): the same rows, the same keys, the same numbers."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from regression import CUBE, FIXTURE, pointmaze_overrides, platform_id, run_rows
+
+RECORDED = json.loads(FIXTURE.read_text())
+SAME_PLATFORM = RECORDED["platform"] == platform_id()
+RTOL = 0.0 if SAME_PLATFORM else 1e-3  # other CPUs' kernels round differently; see tests/regression.py
+
+
+def assert_same_rows(got: list[dict], recorded: list[dict]) -> None:
+    assert len(got) == len(recorded), f"{len(got)} rows, recorded {len(recorded)}"
+    for index, (row, old) in enumerate(zip(got, recorded)):
+        assert row.keys() == old.keys(), f"row {index}: keys {sorted(set(row) ^ set(old))} differ"
+        for key, value in old.items():
+            new = row[key]
+            if isinstance(value, float) and isinstance(new, float):
+                close = math.isclose(new, value, rel_tol=RTOL, abs_tol=RTOL * 1e-3) or (math.isnan(new) and math.isnan(value))
+                assert close, f"row {index} (env step {old.get('env_steps')}): {key} = {new!r}, recorded {value!r}"
+            else:
+                assert new == value, f"row {index}: {key} = {new!r}, recorded {value!r}"
+
+
+@pytest.mark.parametrize("name", sorted(RECORDED["runs"]))
+def test_run_reproduces_the_recorded_rows(name, tmp_path):
+    task, method = name.split("/")
+    overrides = CUBE if task == "cube-single" else pointmaze_overrides(method)
+    demos = 10 if task == "cube-single" else 20
+    assert_same_rows(run_rows(task, method, overrides, tmp_path, demos), RECORDED["runs"][name])
