@@ -23,7 +23,7 @@ import shutil
 import time
 import tomllib
 import traceback
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -356,10 +356,18 @@ def plan_job(spec: RunSpec, out: Path, state: dict | None = None, retry_failed: 
         if learning_overrides(stored) != learning_overrides(spec.overrides):
             raise OGPOError(f"{path} was started with overrides {stored}, not {spec.overrides}; pass another --out "
                             "or delete that run directory")
-    if (path / "checkpoints" / "latest").exists():
-        meta, _ = load_checkpoint(path, groups=())
-        return Job(spec, path, "skip" if meta["loop"]["complete"] else "resume", meta["loop"]["env_steps"])
-    return Job(spec, path, "restart" if (path / "config.json").exists() else "start")
+    return as_on_disk(Job(spec, path, "start"))
+
+
+def as_on_disk(job: Job) -> Job:
+    """`job` with the action its run directory asks for now: skip or resume from its latest checkpoint, restart a
+    run that died before its first checkpoint, or start. Planning asks it, and so does each run again when it
+    executes: Ray retries the task of a worker that died, and the retry finds what the first try left."""
+    if (job.path / "checkpoints" / "latest").exists():
+        meta, _ = load_checkpoint(job.path, groups=())
+        return replace(job, action="skip" if meta["loop"]["complete"] else "resume",
+                       checkpoint_steps=meta["loop"]["env_steps"])
+    return replace(job, action="restart" if (job.path / "config.json").exists() else "start")
 
 
 def make_plan(grid: Grid, out: Path, retry_failed: bool = False) -> Plan:
@@ -494,6 +502,9 @@ def execute(job: Job, bc: BCResult, preset: str, extra: dict, progress: bool = F
             return Outcome(job, "interrupted", f"its BC start {bc.path} was stopped before it finished")
         return Outcome(job, "failed", f"its BC start {bc.path} failed")
     try:
+        job = as_on_disk(job)
+        if job.action == "skip":  # a retried task whose first try finished
+            return skipped(job)
         summary = train(job, bc.path, preset, extra, progress)
     except Interrupted as err:  # SIGTERM / SIGINT: checkpointed, resumed by the next sweep like any cut run
         return Outcome(job, "interrupted", str(err), seconds=time.time() - start)

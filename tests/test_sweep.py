@@ -5,6 +5,7 @@ import os
 import re
 import shutil
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -149,6 +150,31 @@ def test_interrupted_run_resumes_and_dead_run_restarts(local_sweep, tmp_path, ca
     assert [r["env_steps"] for r in rows(cut) if "eval/success_rate" in r] == [
         r["env_steps"] for r in full_rows if "eval/success_rate" in r]
     assert rows(dead) == rows(finished / "toy-bimodal/calql/seed0")
+
+
+def test_a_retried_task_continues_from_what_its_first_try_left(local_sweep, tmp_path):
+    """Ray retries the task of a worker that died (a killed or stopped process): the retry must resume from the
+    checkpoint its first try wrote, or restart a run that died before one, not fail on the run directory."""
+    from ogpo.cli import build_parser
+    from ogpo.sweep import BCResult, as_on_disk, execute, execution_overrides, grid_from_args, make_plan
+
+    grid_file, finished, _ = local_sweep
+    out = tmp_path / "out"
+    shutil.copytree(finished, out)
+    argv = sweep_args(grid_file, out)
+    grid = grid_from_args(build_parser(argv).parse_args(argv))
+    jobs = {str(job.path.relative_to(out / "toy-bimodal")): job for job in make_plan(grid, out).jobs}
+    dead, cut = jobs["calql/seed0"], jobs["ogpo+/seed1"]
+    shutil.rmtree(dead.path / "checkpoints")  # the first try died before its first checkpoint
+    meta, _ = load_checkpoint(cut.path, groups=())
+    for job, expected in ((dead, "restart"), (cut, "skip")):
+        first_try = replace(job, action="start")  # what the task was planned as before its first try
+        assert as_on_disk(first_try).action == expected
+        extra = execution_overrides("toy-bimodal", job.spec.overrides, 1)
+        outcome = execute(first_try, BCResult("toy-bimodal", out / "toy-bimodal" / "bc"), grid.preset, extra)
+        assert outcome.status == ("finished" if expected == "restart" else "skipped"), outcome.message
+    assert rows(dead.path) == rows(finished / "toy-bimodal/calql/seed0")
+    assert load_checkpoint(cut.path, groups=())[0]["loop"] == meta["loop"]
 
 
 def test_a_resumed_run_takes_new_bookkeeping_overrides_and_learns_the_same(local_sweep, tmp_path, capsys):
