@@ -55,7 +55,8 @@ def finetune_time_split(task_name: str, algos: list[str], env_steps: int, bc_ste
                         compile_mode: str) -> list[dict]:
     """One short fine-tuning run per method from one brief BC start; each run's median time split after warm-up."""
     from ogpo.pipeline import generate_demos
-    from ogpo.config import ALGO_PRESETS, build_config
+    from ogpo.algos.registry import ALGORITHMS
+    from ogpo.config import build_config
     from ogpo.train.online import finetune
     from ogpo.train.pretrain import pretrain
 
@@ -71,7 +72,7 @@ def finetune_time_split(task_name: str, algos: list[str], env_steps: int, bc_ste
                  progress=False)
         for algo in algos:
             # A short warm-up, never longer than the method's own (DPPO's is 0: it learns from its first rollout).
-            warmup = min(1000, env_steps // 4, ALGO_PRESETS[algo].get("train.warmup_env_steps", 1000))
+            warmup = min(1000, env_steps // 4, ALGORITHMS[algo].switches.get("train.warmup_env_steps", 1000))
             cfg = build_config("cpu", task=task_name, algo=algo,
                                overrides={**overrides, "train.warmup_env_steps": warmup})
             tick = time.perf_counter()

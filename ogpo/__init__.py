@@ -30,23 +30,27 @@ class Interrupted(OGPOError):
     EXIT_CODE = 75  # EX_TEMPFAIL: try again later (resume)
 
 
+def _lazy_exports(module: str, lazy: dict[str, str], namespace: dict):
+    """A module's `__getattr__` and `__dir__` for public names imported from their modules (`lazy`: name ->
+    module) on first use, so importing it stays light; dir(), help() and IDEs list them without importing them."""
+
+    def __getattr__(name: str):
+        if name in lazy:
+            import importlib
+
+            return getattr(importlib.import_module(lazy[name]), name)
+        raise AttributeError(f"module {module!r} has no attribute {name!r}")
+
+    def __dir__() -> list[str]:
+        return sorted({*namespace, *lazy})
+
+    return __getattr__, __dir__
+
+
 _LAZY = {"load_policy": "ogpo.deploy", "export_policy": "ogpo.deploy", "Policy": "ogpo.deploy",
          "pretrain": "ogpo.pipeline", "finetune": "ogpo.pipeline", "demo": "ogpo.pipeline",
          "generate_demos": "ogpo.pipeline", "get_task": "ogpo.envs.registry"}
-"""Public name -> the module it is imported from on first use."""
+"""Public name -> the module it is imported from on first use (no torch or simulators before)."""
 
 __all__ = ["OGPOError", "Interrupted", "__version__", *_LAZY]
-
-
-def __getattr__(name: str):
-    # The public surface, imported on first use so `import ogpo` stays light (no torch or simulators).
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'ogpo' has no attribute {name!r}")
-
-
-def __dir__() -> list[str]:
-    # dir(ogpo), help(ogpo) and IDEs list the lazily loaded names too, without importing them.
-    return sorted({*globals(), *_LAZY})
+__getattr__, __dir__ = _lazy_exports(__name__, _LAZY, globals())

@@ -183,6 +183,7 @@ def stages(runs: list[Path], bc: Path | None = None) -> list[Stage]:
 
 def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Path | None = None,
             num_states: int = 4, samples: int = 256, embedding: str = "pca", seed: int = 0) -> dict:
+    from ogpo.algos import method_spec
     from ogpo.config import RunConfig
     from ogpo.critics import CriticEnsemble
     from ogpo.envs.registry import task_from_metadata
@@ -198,7 +199,7 @@ def analyze(runs: list[Path], out: Path, bc: Path | None = None, states_file: Pa
     reference_path = next(s.path for s in plan if s.stage == "end")  # the first run's last checkpoint
     meta, _ = load_checkpoint(reference_path, groups=())
     cfg = RunConfig.from_dict(meta["config"])
-    if cfg.train.algo == "dppo" or (cfg.train.algo == "dsrl" and cfg.dsrl.variant == "noise"):
+    if not method_spec(cfg.train.algo).has_chunk_critic(cfg):
         raise OGPOError(f"the first run ({reference_path}) has no critic of (state, action chunk) ({cfg.train.algo}); "
                         "put a run with a Q ensemble on action chunks (ogpo+, qc, expo, ...) first")
     task = task_from_metadata(meta["task"])

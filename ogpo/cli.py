@@ -31,19 +31,11 @@ def _named_in_argv(argv: list[str], *flags: str) -> str | None:
     return None
 
 
-def method_names() -> tuple[str, ...]:
-    """The fine-tuning methods of the registry (`ogpo algos`), for the help of `--algo` and `--train.algo`."""
-    from ogpo.algos import ALGORITHMS
-
-    return tuple(ALGORITHMS)
-
-
 def _algo_argument(parser: argparse.ArgumentParser) -> None:
-    from ogpo.config import LazyHelp
+    from ogpo.config import choices
 
-    parser.add_argument("--algo", action=LazyHelp, render=lambda: (
-        f"fine-tuning method (= --train.algo; default ogpo+; `ogpo algos` describes them): "
-        f"{', '.join(method_names())}"))
+    parser.add_argument("--algo", help=f"fine-tuning method (= --train.algo; default ogpo+; `ogpo algos` describes "
+                                       f"them): {', '.join(choices('train.algo'))}")
 
 
 def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy", "critic", "actor", "pretrain"),
@@ -55,7 +47,7 @@ def _config_parser(parser: argparse.ArgumentParser, sections=("train", "policy",
     parser.add_argument("--config", metavar="FILE",
                         help="TOML of [section] tables (as `ogpo config` prints); flags given on the command line win")
     add_config_arguments(parser, sections, _named_in_argv(argv, "--task", "--train.task"),
-                         _named_in_argv(argv, "--algo", "--train.algo"), notes, {"train.algo": method_names})
+                         _named_in_argv(argv, "--algo", "--train.algo"), notes)
 
 
 def _overrides(args: argparse.Namespace) -> dict:
@@ -100,11 +92,23 @@ def _settings(values: dict) -> str:
     return ", ".join(f"{key}={value}" for key, value in values.items()) or "none"
 
 
+def add_tasks(sub, argv: list[str]) -> None:
+    p = sub.add_parser("tasks", help="list registered tasks")
+    p.add_argument("--show-defaults", action="store_true",
+                   help="also print each task's config defaults per preset, and per method where its launch script differs")
+    p.set_defaults(func=cmd_tasks)
+
+
 def cmd_algos(args) -> None:
     from ogpo.algos import ALGORITHMS
 
-    for name, info in ALGORITHMS.items():
-        print(f"{name:<10} [{'|'.join(info.policies)}] {info.description}")
+    for name, spec in ALGORITHMS.items():
+        print(f"{name:<10} [{'|'.join(spec.policies)}] [{'|'.join(spec.observations)}] {spec.description}")
+
+
+def add_algos(sub, argv: list[str]) -> None:
+    sub.add_parser("algos", help="list fine-tuning methods (the registry, ogpo/algos/registry.py)").set_defaults(
+        func=cmd_algos)
 
 
 def cmd_demos(args) -> None:
@@ -119,6 +123,16 @@ def cmd_demos(args) -> None:
                       "expert_success_rate": float(demos.success.mean()), "seconds": round(time.time() - start, 1)}))
 
 
+def add_demos(sub, argv: list[str]) -> None:
+    p = sub.add_parser("demos", help="generate scripted-expert demonstrations, written in the suite's own format")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=positive_int, default=100, help="demonstration episodes to record (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the expert's resets and action noise (default 0)")
+    p.add_argument("--out", help="output file (.npz OGBench, .hdf5 robomimic, .zarr diffusion_policy); default: "
+                   "the task's demo_file in the current directory")
+    p.set_defaults(func=cmd_demos)
+
+
 def cmd_pretrain(args) -> dict:
     from ogpo.pipeline import pretrain
 
@@ -129,6 +143,21 @@ def cmd_pretrain(args) -> dict:
     return summary
 
 
+def add_pretrain(sub, argv: list[str]) -> None:
+    p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow or diffusion policy (--policy.kind)")
+    p.add_argument("--task")
+    p.add_argument("--demos", help="demonstration file, data-set dir or data-set root (see `ogpo tasks`); default: "
+                   "generate with the task's scripted expert")
+    p.add_argument("--filter", help="robomimic mask/<filter> split to train on, e.g. train")
+    p.add_argument("--run-dir")
+    p.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue a BC run that SIGTERM / SIGINT stopped (its own config and demonstrations)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--device")
+    _config_parser(p, ("policy", "pretrain", "train"), argv)
+    p.set_defaults(func=cmd_pretrain)
+
+
 def cmd_finetune(args) -> dict:
     from ogpo.pipeline import finetune
 
@@ -137,6 +166,29 @@ def cmd_finetune(args) -> dict:
                        demo_filter=args.filter, resume=args.resume, checkpoint=args.checkpoint)
     print(json.dumps(summary))
     return summary
+
+
+def add_finetune(sub, argv: list[str]) -> None:
+    from ogpo.config import METHOD_SECTIONS
+
+    p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
+    _algo_argument(p)
+    p.add_argument("--policy", help="BC run directory or checkpoint")
+    p.add_argument("--resume", help="run directory to continue from its newest intact checkpoint")
+    p.add_argument("--checkpoint", help="with --resume: continue from this checkpoint (a name under RUN/checkpoints, "
+                                        "e.g. 40000) instead of the newest intact one")
+    p.add_argument("--demos", help="demonstrations for train.demos_in_buffer and for the offline critic pretraining "
+                   "of calql, wsrl and qc; default: the BC run's demonstration file (<policy>/<task demo_file>)")
+    p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
+    p.add_argument("--run-dir", help="the run directory to create (default runs/<task>-<algo>-<time>)")
+    p.add_argument("--task", help="the task (default: the BC checkpoint's; `ogpo tasks` lists them)")
+    p.add_argument("--seed", type=int, help="seed of networks, sampling and env resets (= --train.seed; default 0)")
+    p.add_argument("--device", help="torch device, cpu or cuda (= --train.device; default cpu)")
+    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS), argv, notes={
+        "policy": "Fine-tuning takes these from the BC checkpoint (the defaults below are the preset's, not the "
+                  "checkpoint's); a flag changes how the network samples (sigma, clipping), a different network "
+                  "shape is refused."})
+    p.set_defaults(func=cmd_finetune)
 
 
 def cmd_eval(args) -> dict:
@@ -170,113 +222,7 @@ def cmd_eval(args) -> dict:
     return out
 
 
-def cmd_analyze(args) -> dict:
-    from ogpo.analysis import analyze
-
-    result = analyze(args.runs, Path(args.out), Path(args.bc) if args.bc else None,
-                     Path(args.states) if args.states else None, args.num_states, args.samples, args.embedding, args.seed)
-    print(json.dumps({"out": args.out, "stages": [(s["run"], s["stage"]) for s in result["stages"]]}))
-    return result
-
-
-def cmd_config(args) -> str:
-    from ogpo.config import build_config, to_toml
-
-    overrides = _overrides(args)  # first: a --config file may set the preset
-    text = to_toml(build_config(args.preset, overrides=overrides))
-    print(text, end="")
-    return text
-
-
-def cmd_export(args) -> dict:
-    from ogpo.deploy import export_policy
-
-    out = export_policy(args.checkpoint, args.out)
-    summary = {"export": str(out), "files": sorted(p.name for p in out.iterdir())}
-    print(json.dumps(summary))
-    return summary
-
-
-def cmd_demo(args) -> dict:
-    """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
-    from ogpo.pipeline import demo
-
-    overrides = _overrides(args)
-    summary = demo(overrides.pop("train.task", args.task), args.run_dir, preset=args.preset, overrides=overrides,
-                   final_episodes=args.final_episodes)
-    print(json.dumps(summary, indent=2))
-    return summary
-
-
-def cmd_report(args) -> dict:
-    from ogpo.report import build_report
-
-    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric)
-    print(text, end="")
-    return report
-
-
-def cmd_sweep(args) -> list:
-    from ogpo.sweep import sweep_from_args
-
-    return sweep_from_args(args)
-
-
-def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
-    """The parser; `argv` only tailors the help's defaults to a given --task / --algo."""
-    from ogpo import __version__
-
-    parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
-    parser.add_argument("--version", action="version", version=f"ogpo {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("tasks", help="list registered tasks")
-    p.add_argument("--show-defaults", action="store_true",
-                   help="also print each task's config defaults per preset, and per method where its launch script differs")
-    p.set_defaults(func=cmd_tasks)
-    sub.add_parser("algos", help="list fine-tuning methods").set_defaults(func=cmd_algos)
-
-    p = sub.add_parser("demos", help="generate scripted-expert demonstrations, written in the suite's own format")
-    p.add_argument("--task", required=True)
-    p.add_argument("--episodes", type=positive_int, default=100, help="demonstration episodes to record (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the expert's resets and action noise (default 0)")
-    p.add_argument("--out", help="output file (.npz OGBench, .hdf5 robomimic, .zarr diffusion_policy); default: "
-                   "the task's demo_file in the current directory")
-    p.set_defaults(func=cmd_demos)
-
-    p = sub.add_parser("pretrain", help="clip-BC pretraining of a flow or diffusion policy (--policy.kind)")
-    p.add_argument("--task")
-    p.add_argument("--demos", help="demonstration file, data-set dir or data-set root (see `ogpo tasks`); default: "
-                   "generate with the task's scripted expert")
-    p.add_argument("--filter", help="robomimic mask/<filter> split to train on, e.g. train")
-    p.add_argument("--run-dir")
-    p.add_argument("--resume", metavar="RUN_DIR",
-                   help="continue a BC run that SIGTERM / SIGINT stopped (its own config and demonstrations)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--device")
-    _config_parser(p, ("policy", "pretrain", "train"), argv)
-    p.set_defaults(func=cmd_pretrain)
-
-    p = sub.add_parser("finetune", help="online fine-tuning from a BC checkpoint (or --resume a run)")
-    _algo_argument(p)
-    p.add_argument("--policy", help="BC run directory or checkpoint")
-    p.add_argument("--resume", help="run directory to continue from its newest intact checkpoint")
-    p.add_argument("--checkpoint", help="with --resume: continue from this checkpoint (a name under RUN/checkpoints, "
-                                        "e.g. 40000) instead of the newest intact one")
-    p.add_argument("--demos", help="demonstrations for train.demos_in_buffer and for the offline critic pretraining "
-                   "of calql and wsrl; default: the BC run's demonstration file (<policy>/<task demo_file>)")
-    p.add_argument("--filter", help="robomimic mask/<filter> split of --demos")
-    p.add_argument("--run-dir", help="the run directory to create (default runs/<task>-<algo>-<time>)")
-    p.add_argument("--task", help="the task (default: the BC checkpoint's; `ogpo tasks` lists them)")
-    p.add_argument("--seed", type=int, help="seed of networks, sampling and env resets (= --train.seed; default 0)")
-    p.add_argument("--device", help="torch device, cpu or cuda (= --train.device; default cpu)")
-    from ogpo.config import METHOD_SECTIONS
-
-    _config_parser(p, ("train", "policy", "critic", "actor", *METHOD_SECTIONS), argv, notes={
-        "policy": "Fine-tuning takes these from the BC checkpoint (the defaults below are the preset's, not the "
-                  "checkpoint's); a flag changes how the network samples (sigma, clipping), a different network "
-                  "shape is refused."})
-    p.set_defaults(func=cmd_finetune)
-
+def add_eval(sub, argv: list[str]) -> None:
     p = sub.add_parser("eval", help="evaluate a checkpoint; prints JSON with success_rate and episodes",
                        description="Evaluate a run's newest intact checkpoint (or a checkpoint directory) on fresh "
                                    "episodes; prints JSON with the task, the checkpoint used, the mode, success_rate, "
@@ -299,17 +245,54 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--video-episodes", type=int, default=4, help="episodes to film with --video")
     p.set_defaults(func=cmd_eval)
 
+
+def cmd_config(args) -> str:
+    from ogpo.config import build_config, to_toml
+
+    overrides = _overrides(args)  # first: a --config file may set the preset
+    text = to_toml(build_config(args.preset, overrides=overrides))
+    print(text, end="")
+    return text
+
+
+def add_config(sub, argv: list[str]) -> None:
+    from ogpo.config import METHOD_SECTIONS
+
     p = sub.add_parser("config", help="print the fully resolved config (preset, task, algo, flags) as TOML")
     p.add_argument("--task", help="the task (= --train.task; `ogpo tasks` lists them, or gym:ID, MODULE:FACTORY)")
     _algo_argument(p)
     _config_parser(p, ("train", "policy", "critic", "actor", "pretrain", *METHOD_SECTIONS), argv)
     p.set_defaults(func=cmd_config)
 
+
+def cmd_export(args) -> dict:
+    from ogpo.deploy import export_policy
+
+    out = export_policy(args.checkpoint, args.out)
+    summary = {"export": str(out), "files": sorted(p.name for p in out.iterdir())}
+    print(json.dumps(summary))
+    return summary
+
+
+def add_export(sub, argv: list[str]) -> None:
     p = sub.add_parser("export", help="a slim policy folder (model.safetensors + config.json) for ogpo.load_policy")
     p.add_argument("--checkpoint", required=True, help="run directory or checkpoint directory")
     p.add_argument("--out", required=True, help="folder to write")
     p.set_defaults(func=cmd_export)
 
+
+def cmd_demo(args) -> dict:
+    """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
+    from ogpo.pipeline import demo
+
+    overrides = _overrides(args)
+    summary = demo(overrides.pop("train.task", args.task), args.run_dir, preset=args.preset, overrides=overrides,
+                   final_episodes=args.final_episodes)
+    print(json.dumps(summary, indent=2))
+    return summary
+
+
+def add_demo(sub, argv: list[str]) -> None:
     p = sub.add_parser("demo", help="the whole pipeline on cube-single: demos, clip-BC, OGPO+, evaluation, plot")
     p.add_argument("--task", default="cube-single")
     p.add_argument("--run-dir")
@@ -320,6 +303,16 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     _config_parser(p, argv=argv)
     p.set_defaults(func=cmd_demo)
 
+
+def cmd_report(args) -> dict:
+    from ogpo.report import build_report
+
+    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric)
+    print(text, end="")
+    return report
+
+
+def add_report(sub, argv: list[str]) -> None:
     p = sub.add_parser("report", help="success curves, 95%% bands and steps-to-threshold over seeds of finished runs")
     p.add_argument("runs", nargs="+", help="run directories or folders holding them")
     p.add_argument("--out", default="report", help="output directory (default ./report)")
@@ -331,6 +324,17 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
                    help="evaluation to report: eval (train.eval_policy's ODE) or eval_acting (the rollout acting rule)")
     p.set_defaults(func=cmd_report)
 
+
+def cmd_analyze(args) -> dict:
+    from ogpo.analysis import analyze
+
+    result = analyze(args.runs, Path(args.out), Path(args.bc) if args.bc else None,
+                     Path(args.states) if args.states else None, args.num_states, args.samples, args.embedding, args.seed)
+    print(json.dumps({"out": args.out, "stages": [(s["run"], s["stage"]) for s in result["stages"]]}))
+    return result
+
+
+def add_analyze(sub, argv: list[str]) -> None:
     p = sub.add_parser("analyze", help="how fine-tuning moved the action distribution against the critic (paper section 6)")
     p.add_argument("--runs", nargs="+", required=True, help="fine-tuning run directories of one task (the first run's critic is the reference)")
     p.add_argument("--out", required=True, help="folder for the figures, report.md and analysis.json")
@@ -342,6 +346,14 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_analyze)
 
+
+def cmd_sweep(args) -> list:
+    from ogpo.sweep import sweep_from_args
+
+    return sweep_from_args(args)
+
+
+def add_sweep(sub, argv: list[str]) -> None:
     p = sub.add_parser("sweep", help="a grid of tasks x methods x seeds from one shared BC start per task (Ray)")
     p.add_argument("--out", required=True, help="sweep directory")
     p.add_argument("--grid", help="TOML file: tasks, algos, seeds, preset, [set], [bc], [variants.NAME]")
@@ -363,6 +375,22 @@ def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
                    help="also rerun the runs whose last try failed (as SWEEP_DIR/sweep_state.json records); the "
                         "others are skipped or resumed as by a plain rerun")
     p.set_defaults(func=cmd_sweep)
+
+
+COMMANDS = (add_tasks, add_algos, add_demos, add_pretrain, add_finetune, add_eval, add_config, add_export, add_demo,
+            add_report, add_analyze, add_sweep)
+"""Each adds its subcommand's parser (`argv` tailors the help's defaults to a given --task / --algo), in help order."""
+
+
+def build_parser(argv: list[str] = ()) -> argparse.ArgumentParser:
+    """The parser; `argv` only tailors the help's defaults to a given --task / --algo."""
+    from ogpo import __version__
+
+    parser = argparse.ArgumentParser(prog="ogpo", description=__doc__)
+    parser.add_argument("--version", action="version", version=f"ogpo {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in COMMANDS:
+        add(sub, argv)
     return parser
 
 

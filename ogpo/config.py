@@ -17,6 +17,7 @@ from functools import cache
 from typing import Any, get_type_hints
 
 from ogpo import OGPOError
+from ogpo.algos.registry import ALGORITHMS, method_spec
 
 
 @dataclass
@@ -454,55 +455,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
-ALGO_PRESETS: dict[str, dict[str, Any]] = {
-    "ogpo": {"actor.bc_weight": 0.0, "actor.advantage": "vanilla", "actor.critic_on_success": False},
-    "ogpo+": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
-    "ogpo+ca": {"actor.bc_weight": 1.0, "actor.advantage": "conservative", "actor.critic_on_success": True},
-    # Other extractions on the OGPO+ recipe (critic, success-buffer BC and critic batches): only the actor loss differs.
-    "awr": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
-    "fpo": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
-    "bptt": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True},
-    # Off-policy baselines on the plain replay buffer (no success-buffer BC or critic batches); see algos/qc.py etc.
-    # QC and EXPO at their code's optimiser settings: constant Adam at 3e-4 (QC: one Adam over critic and actor, the
-    # same per-parameter update as two), target critics at tau 0.005.
-    "qc": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
-           "critic.weight_decay": 0.0, "actor.lr": 3e-4, "actor.lr_end": 3e-4, "actor.lr_warmup": 0},
-    # DSRL's code: mean over 10 heads, no soft backup, target entropy -D/2 of the noise, tau 0.005 (0.05 on square).
-    "dsrl": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "dsrl.num_min_qs": 0,
-             "critic.target_aggregation": "mean", "dsrl.backup_entropy": False, "dsrl.target_entropy": -0.5,
-             "critic.tau": 0.005, "critic.lr": 3e-4, "critic.weight_decay": 0.0},
-    "expo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "critic.tau": 0.005, "critic.lr": 3e-4,
-             "critic.weight_decay": 1e-5, "actor.tau": 0.005, "actor.lr": 3e-4, "actor.lr_end": 3e-4,
-             "actor.lr_warmup": 0, "train.actor_update_every": 1},
-    # On-policy DPPO: no replay learning or success BC; update is called at least once per chunk from the first
-    # step (it returns {} until its rollout is full), so the loop's warm-up and UTD credit must not hold it back.
-    "dppo": {"actor.bc_weight": 0.0, "actor.critic_on_success": False, "train.utd": 1.0, "train.warmup_env_steps": 0},
-    # Offline-to-online critic recipes under the OGPO+ actor (vanilla advantages; OGPO+CA differs in the advantage).
-    # Both pretrain the critic offline with Cal-QL; calql keeps the demos in its critic batches, wsrl drops them
-    # and warms up for WSRL's 5000 env steps before updating. CPU-sized regulariser and pretraining (the calql
-    # defaults are Cal-QL's 10 chunks and 20k steps: a cpu-preset critic update costs ~25x an OGPO one on this CPU
-    # at 10, ~5x at 2); with the paper preset on a GPU pass --calql.num_actions 10 --calql.critic_pretrain_steps 20000.
-    "calql": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True,
-              "train.demos_in_buffer": True, "calql.num_actions": 2, "calql.critic_pretrain_steps": 2000},
-    "wsrl": {"actor.bc_weight": 1.0, "actor.advantage": "vanilla", "actor.critic_on_success": True,
-             "train.demos_in_buffer": False, "train.warmup_env_steps": 5000, "calql.num_actions": 2,
-             "calql.critic_pretrain_steps": 2000},
-}
-
-# The same methods' settings that differ by preset: `paper` runs their code's values, `cpu` scales what CPU cost forces
-# (README "Methods"). Applied after ALGO_PRESETS; a task's `algo_defaults` (its launch script's values) come after.
-ALGO_PRESET_SCALES: dict[str, dict[str, dict[str, Any]]] = {
-    # QC's code trains its critic by TD during its whole BC phase; on CPU 2000 TD steps on the demonstrations.
-    "qc": {"paper": {}, "cpu": {"qc.critic_pretrain_steps": 2000}},
-    # EXPO's code: 4 full updates (critic, edit, temperature, base BC) per env step, 20 on square; one on CPU. Its
-    # per-chunk discount is a slip (H-step rewards need gamma^H): the paper preset keeps it to reproduce EXPO's numbers.
-    "expo": {"paper": {"train.utd": 4.0, "expo.chunk_discount": "per_chunk"}, "cpu": {"train.utd": 1.0}},
-    # DSRL's code: 20 updates per executed chunk (5 per env step at H 4; square 4 per chunk), each cheap (no chain).
-    "dsrl": {"paper": {"train.utd": 5.0}, "cpu": {"train.utd": 1.0}},
-}
-
 CHOICES: dict[str, tuple[str, ...]] = {
-    "train.algo": tuple(ALGO_PRESETS), "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
+    "train.eval_mode": ("ode", "sde"), "policy.kind": ("flow", "diffusion"),
     "critic.target_aggregation": ("mean", "min"), "critic.target_sample_mode": ("ode", "sde"),
     "critic.obs": ("image", "shared", "full_state"),
     "critic.success_batch": ("extra", "half"), "policy.obs_norm": ("none", "std", "minmax"),
@@ -516,6 +470,13 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "expo.edit_inputs": ("base_samples", "replay"), "expo.entropy_of": ("scaled", "unit"),
     "expo.evaluate": ("base", "full"), "expo.chunk_discount": ("per_step", "per_chunk"),
 }
+"""Allowed values of the string fields that have a fixed set; `train.algo`'s are the method registry's (`choices`)."""
+
+
+def choices(key: str) -> tuple[str, ...] | None:
+    """The allowed values of config key `key`, or None where any value of its type is allowed. `train.algo`'s are
+    read from the method registry when asked, so a method registered at run time is accepted."""
+    return tuple(ALGORITHMS) if key == "train.algo" else CHOICES.get(key)
 
 
 # Allowed ranges (inclusive; None: unbounded) of the numeric fields a wrong sign or a zero would break,
@@ -542,16 +503,18 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
 }
 
 
-def import_spec(spec: str, field: str, hint: str) -> Any:
-    """The object a `package.module:name` spec names (a task factory, a network factory), imported; an OGPOError
-    naming `field` and the spec, ending in `hint`, if it cannot be."""
+def import_object(spec: str, what: str = "import",
+                  hint: str = "give package.module:name, importable on PYTHONPATH") -> Any:
+    """The object a `package.module:name` spec names (a task factory, a network factory, a method's class),
+    imported; an OGPOError naming `what` and the spec, ending in `hint`, if it cannot be. (Here rather than in
+    utils.py, which imports torch: the config resolves specs without it.)"""
     module_name, sep, name = spec.rpartition(":")
     if not sep or not module_name or not name:
-        raise OGPOError(f"{field} {spec!r} is not of the form package.module:name; {hint}")
+        raise OGPOError(f"{what} {spec!r} is not of the form package.module:name; {hint}")
     try:
         return getattr(importlib.import_module(module_name), name)
     except (ImportError, AttributeError, ValueError) as err:
-        raise OGPOError(f"{field} {spec!r}: cannot import {name!r} from module {module_name!r} ({err}); {hint}") from err
+        raise OGPOError(f"{what} {spec!r}: cannot import {name!r} from module {module_name!r} ({err}); {hint}") from err
 
 
 NETWORK_HINT = "give package.module:factory, importable on PYTHONPATH, with factory(obs_dim, chunk_dim, cfg) -> nn.Module"
@@ -559,7 +522,7 @@ NETWORK_HINT = "give package.module:factory, importable on PYTHONPATH, with fact
 
 def network_factory(spec: str) -> Any:
     """The function `policy.network` names, imported (where configs are built, so a typo is refused at once)."""
-    factory = import_spec(spec, "policy.network", NETWORK_HINT)
+    factory = import_object(spec, "policy.network", NETWORK_HINT)
     if not callable(factory):
         raise OGPOError(f"policy.network {spec!r} names a {type(factory).__name__}, not a function; {NETWORK_HINT}")
     return factory
@@ -601,8 +564,9 @@ def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
         if name not in hints:
             raise OGPOError(f"unknown config key {key!r}; {section} has {', '.join(hints)}")
         converted = _convert(value, hints[name], key)
-        if key in CHOICES and converted not in CHOICES[key]:
-            raise OGPOError(f"{key}: unknown value {converted!r}; choose one of {', '.join(CHOICES[key])}")
+        allowed = choices(key)
+        if allowed is not None and converted not in allowed:
+            raise OGPOError(f"{key}: unknown value {converted!r}; choose one of {', '.join(allowed)}")
         check_range(key, converted)
         setattr(target, name, converted)
     return cfg
@@ -610,10 +574,10 @@ def apply_overrides(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
 
 def build_config(preset: str = "cpu", task: str | None = None, algo: str | None = None,
                  overrides: dict[str, Any] | None = None) -> RunConfig:
-    """Defaults -> preset -> task defaults for that preset -> algorithm switches (ALGO_PRESETS, then the preset's
-    ALGO_PRESET_SCALES) -> the task's defaults for that algorithm and preset -> explicit overrides. The task is
-    resolved (`get_task`: a `gym:` env is made and probed) and a `policy.network` factory imported, so a wrong one
-    is refused here, before anything runs."""
+    """Defaults -> preset -> task defaults for that preset -> the method's settings for that preset (its registry
+    entry's switches, then its `by_preset` values) -> the task's defaults for that method and preset -> explicit
+    overrides. The task is resolved (`get_task`: a `gym:` env is made and probed) and a `policy.network` factory
+    imported, so a wrong one is refused here, before anything runs."""
     from ogpo.envs.registry import get_task
 
     if preset not in PRESETS:
@@ -624,10 +588,7 @@ def build_config(preset: str = "cpu", task: str | None = None, algo: str | None 
     cfg.train.task = task or overrides.pop("train.task", cfg.train.task)
     apply_overrides(cfg, get_task(cfg.train.task).defaults.get(preset, {}))
     cfg.train.algo = algo or overrides.pop("train.algo", cfg.train.algo)
-    if cfg.train.algo not in ALGO_PRESETS:
-        raise OGPOError(f"unknown algorithm {cfg.train.algo!r}; choose one of {', '.join(ALGO_PRESETS)} (see `ogpo algos`)")
-    apply_overrides(cfg, ALGO_PRESETS[cfg.train.algo])
-    apply_overrides(cfg, ALGO_PRESET_SCALES.get(cfg.train.algo, {}).get(preset, {}))
+    apply_overrides(cfg, method_spec(cfg.train.algo).settings(preset))
     apply_overrides(cfg, get_task(cfg.train.task).algo_defaults.get(cfg.train.algo, {}).get(preset, {}))
     apply_overrides(cfg, overrides)
     if cfg.policy.network:
@@ -646,33 +607,11 @@ def field_docs(cls: type) -> dict[str, str]:
     return docs
 
 
-class LazyHelp(argparse.Action):
-    """A plain `store` flag whose help text `render()` builds only when the help is shown, so building the parser
-    imports nothing it names (the method registry, `ogpo.algos`, imports torch)."""
-
-    def __init__(self, *args, render, **kwargs):
-        self.render = render
-        super().__init__(*args, **kwargs)
-
-    @property
-    def help(self) -> str:
-        return self.render()
-
-    @help.setter
-    def help(self, value) -> None:  # argparse sets it; the rendered text replaces it
-        pass
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        setattr(namespace, self.dest, values)
-
-
 def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, ...] = SECTIONS,
-                         task: str | None = None, algo: str | None = None,
-                         notes: dict[str, str] | None = None, choices_of: dict[str, Any] | None = None) -> None:
-    """One `--section.field` flag per config field, help from its docstring and the value each preset resolves
-    to for `task` and `algo` (the layering of `build_config`); unset flags stay None. `notes`: a line of help
-    per section (its argument group's description). `choices_of`: {key: function returning its choices}, called
-    when the help is shown (instead of `CHOICES`), e.g. the method registry for `train.algo`."""
+                         task: str | None = None, algo: str | None = None, notes: dict[str, str] | None = None) -> None:
+    """One `--section.field` flag per config field, help from its docstring, its allowed values (`choices`) and
+    the value each preset resolves to for `task` and `algo` (the layering of `build_config`); unset flags stay
+    None. `notes`: a line of help per section (its argument group's description)."""
     resolved = {}
     for preset in PRESETS:
         try:
@@ -687,17 +626,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, sections: tuple[str, .
             key = f"{section}.{f.name}"
             values = {preset: getattr(getattr(cfg, section), f.name) for preset, cfg in resolved.items()}
             default = ", ".join(f"{preset}: {value}" for preset, value in values.items())
-
-            def render(key=key, doc=docs.get(f.name, ""), default=default) -> str:
-                listed = (choices_of or {}).get(key, lambda: CHOICES.get(key))()
-                choices = f" {{{','.join(listed)}}}" if listed else ""
-                return f"{doc}{choices} (default {default}{where})"
-
+            listed = choices(key)
+            allowed = f" {{{','.join(listed)}}}" if listed else ""
             metavar = f.type.upper() if isinstance(f.type, str) else "V"
-            if key in (choices_of or {}):
-                group.add_argument(f"--{key}", dest=key, default=None, metavar=metavar, action=LazyHelp, render=render)
-            else:
-                group.add_argument(f"--{key}", dest=key, default=None, metavar=metavar, help=render())
+            group.add_argument(f"--{key}", dest=key, default=None, metavar=metavar,
+                               help=f"{docs.get(f.name, '')}{allowed} (default {default}{where})")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -740,8 +673,3 @@ def overrides_from_toml(path: str) -> dict[str, Any]:
             raise OGPOError(f"--config {path}: unknown top-level key {key!r}; use [section] tables of "
                             f"{', '.join(SECTIONS)} (as `ogpo config` prints)")
     return overrides
-
-
-def dumps(cfg: RunConfig) -> str:
-    return json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
-

@@ -22,7 +22,7 @@ from safetensors.torch import load_model, save_model
 from torch import nn
 
 from ogpo import OGPOError
-from ogpo.algos import Algorithm, make_algorithm
+from ogpo.algos.base import Method, make_algorithm
 from ogpo.config import RunConfig
 from ogpo.envs.registry import task_from_metadata
 from ogpo.normalization import Normalizer
@@ -51,7 +51,7 @@ class Policy:
         action = policy.step(obs)              # [A]; a new chunk every `policy.horizon` calls
     """
 
-    def __init__(self, gcp: nn.Module | None, algo: Algorithm | None, cfg: RunConfig, normalizer: Normalizer,
+    def __init__(self, gcp: nn.Module | None, algo: Method | None, cfg: RunConfig, normalizer: Normalizer,
                  meta: dict, how: str = "eval", device: torch.device | str = "cpu", seed: int = 0):
         if how not in ("eval", "acting"):
             raise OGPOError(f"how must be 'eval' or 'acting', got {how!r}")
@@ -61,17 +61,13 @@ class Policy:
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.algorithm = algo  # the fine-tuning method the policy acts through (None for a BC checkpoint)
         self._networks = [gcp] if algo is None else list(algo.modules().values())
-        # image tasks pass each observation's frames too (methods that read states only take none)
-        def frames_kw(frames):
-            return {} if frames is None else {"frames": frames}
-
         if algo is None:  # a BC checkpoint: the GCP itself, as clip-BC evaluated it
-            self._sampler = lambda obs, f: gcp.sample(obs, cfg.train.eval_mode, self.generator, **frames_kw(f))
+            self._sampler = lambda obs, f: gcp.sample(obs, cfg.train.eval_mode, self.generator, frames=f)
         elif how == "acting":
-            self._sampler = lambda obs, f: algo.act(obs, "sde", self.generator, **frames_kw(f))
+            self._sampler = lambda obs, f: algo.act(obs, "sde", self.generator, frames=f)
         else:
             evaluated = algo.evaluation_policy()
-            self._sampler = lambda obs, f: evaluated.sample(obs, cfg.train.eval_mode, self.generator, **frames_kw(f))
+            self._sampler = lambda obs, f: evaluated.sample(obs, cfg.train.eval_mode, self.generator, frames=f)
         self._queue: np.ndarray | None = None  # [B, H, A]: each env's current chunk
         self._left: np.ndarray | None = None  # [B]: actions of its chunk each env has not executed yet
 
@@ -160,7 +156,7 @@ class Policy:
 
 
 def build_networks(cfg: RunConfig, task_meta: dict, kind: str | None,
-                   device: torch.device | str) -> tuple[nn.ModuleDict, Algorithm | None]:
+                   device: torch.device | str) -> tuple[nn.ModuleDict, Method | None]:
     """Freshly initialised networks of a checkpoint or export: the GCP alone for a BC run, else every network of
     the method (the ModuleDict shares the algorithm's modules)."""
     task = task_from_metadata(task_meta)
@@ -171,7 +167,7 @@ def build_networks(cfg: RunConfig, task_meta: dict, kind: str | None,
     return nn.ModuleDict(algo.modules()), algo
 
 
-def _from_checkpoint(path: Path | str, device) -> tuple[nn.ModuleDict, Algorithm | None, RunConfig, Normalizer, dict]:
+def _from_checkpoint(path: Path | str, device) -> tuple[nn.ModuleDict, Method | None, RunConfig, Normalizer, dict]:
     meta, _ = load_checkpoint(path, groups=())
     cfg = RunConfig.from_dict(meta["config"])
     networks, algo = build_networks(cfg, meta["task"], meta.get("kind"), device)
@@ -181,8 +177,8 @@ def _from_checkpoint(path: Path | str, device) -> tuple[nn.ModuleDict, Algorithm
     return networks.eval(), algo, cfg, Normalizer.from_dict(meta["normalizer"]), meta
 
 
-def acting_networks(networks: nn.ModuleDict, algo: Algorithm | None) -> nn.ModuleDict:
-    """The networks acting reads, in both modes (`Algorithm.acting_modules`): what an export holds. A BC
+def acting_networks(networks: nn.ModuleDict, algo: Method | None) -> nn.ModuleDict:
+    """The networks acting reads, in both modes (`Method.acting_modules`): what an export holds. A BC
     checkpoint's GCP; OGPO's online and EMA actor and target critic, but not the online critic, which only learns
     (QC: its actor and online critic; EXPO, DSRL, DPPO: their own)."""
     names = tuple(networks) if algo is None else algo.acting_modules()
@@ -232,7 +228,7 @@ def _refuse_calls(module: nn.Module, name: str, path: Path) -> None:
     module.register_forward_pre_hook(refuse)
 
 
-def _from_export(path: Path, device) -> tuple[nn.ModuleDict, Algorithm | None, RunConfig, Normalizer, dict]:
+def _from_export(path: Path, device) -> tuple[nn.ModuleDict, Method | None, RunConfig, Normalizer, dict]:
     try:
         config = json.loads((path / "config.json").read_text())
     except (OSError, json.JSONDecodeError) as err:

@@ -13,6 +13,7 @@ back at a random integer offset per sample.
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
@@ -35,6 +36,13 @@ def random_shift(frames: Tensor, pad: int = 4, generator: torch.Generator | None
     batch = torch.arange(b, device=frames.device)[:, None, None]
     cropped = padded.permute(0, 2, 3, 1)[batch, rows, cols]  # [B, Hi, Wi, 3V]
     return cropped.reshape(b, h, w, v, c).permute(0, 3, 1, 2, 4).to(frames.dtype)
+
+
+def frames_tensor(frames: np.ndarray | None, device: torch.device | str, rows: np.ndarray | slice = slice(None)
+                  ) -> Tensor | None:
+    """Envs' uint8 frames [n, V, Hi, Wi, 3] (`VecEnv.frames`), the `rows` asked, as a tensor on `device`; a state
+    task's None stays None, so a caller passes `frames=` to every actor alike."""
+    return None if frames is None else torch.as_tensor(frames[rows], device=device)
 
 
 def augment_frames(frames: Tensor | None, shift: int) -> Tensor | None:

@@ -2,7 +2,8 @@
 of OGPO+ on cube-single, recorded from the code before a refactor and compared after it
 (`tests/test_regression.py`).
 
-    python tests/regression.py            # rewrite tests/fixtures/regression.json from the current code
+    python tests/regression.py                                # rewrite tests/fixtures/regression.json from the current code
+    python tests/regression.py --add toy-pointmaze/ogpo+rank  # add one new run's entry, the others as they are
 
 Rows keep every logged number except wall-clock ones (`time_s`, `time/*`). Bit for bit on the machine and torch
 build that recorded the fixture (its `platform` entry); elsewhere CPU kernels may round differently, so the
@@ -65,15 +66,42 @@ def pointmaze_overrides(method: str) -> dict:
     return {**SMALL, "train.env_steps": POINTMAZE_ENV_STEPS.get(method, 300)}
 
 
-def record(root: Path) -> dict:
-    import torch
+def recorded_run(name: str, root: Path) -> list[dict]:
+    """The comparable rows of the fixture's run `name` ("<task>/<method>"), run now under `root`."""
+    task, method = name.split("/")
+    if task == "cube-single":
+        return run_rows(task, method, CUBE, root, 10)
+    return run_rows(task, method, pointmaze_overrides(method), root, 20)
 
+
+def run_names() -> list[str]:
+    """Every registered method on toy-pointmaze, and OGPO+ on cube-single."""
     from ogpo.algos import ALGORITHMS
 
+    return [f"toy-pointmaze/{method}" for method in ALGORITHMS] + ["cube-single/ogpo+"]
+
+
+def record(root: Path, names: list[str]) -> dict[str, list[dict]]:
+    import torch
+
     torch.set_num_threads(1)
-    runs = {f"toy-pointmaze/{m}": run_rows("toy-pointmaze", m, pointmaze_overrides(m), root / m, 20) for m in ALGORITHMS}
-    runs["cube-single/ogpo+"] = run_rows("cube-single", "ogpo+", CUBE, root / "cube", 10)
-    return {"platform": platform_id(), "runs": runs}
+    return {name: recorded_run(name, root / name.replace("/", "-")) for name in names}
+
+
+def dump(fixture: dict) -> str:
+    return json.dumps(fixture, indent=1, sort_keys=True) + "\n"
+
+
+def add_run(name: str, root: Path) -> None:
+    """Record run `name` alone and add it to the fixture, leaving every other entry byte for byte as it was: for a
+    method registered after the fixture was recorded. An entry already recorded is never replaced."""
+    fixture = json.loads(FIXTURE.read_text())
+    if name in fixture["runs"]:
+        raise SystemExit(f"{FIXTURE} already records {name}; it is what the code must reproduce, not replaced")
+    if fixture["platform"] != platform_id():
+        raise SystemExit(f"{FIXTURE} was recorded on {fixture['platform']}; this is {platform_id()}: record there")
+    fixture["runs"].update(record(root, [name]))
+    FIXTURE.write_text(dump(fixture))
 
 
 def platform_id() -> dict:
@@ -94,11 +122,18 @@ def _cpu_model() -> str:
 
 
 if __name__ == "__main__":
+    import argparse
     import tempfile
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--add", metavar="TASK/METHOD", help="record this run alone and add it to the fixture")
+    args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        fixture = record(Path(tmp))
-    FIXTURE.parent.mkdir(exist_ok=True)
-    FIXTURE.write_text(json.dumps(fixture, indent=1, sort_keys=True) + "\n")
+        if args.add:
+            add_run(args.add, Path(tmp))
+        else:
+            FIXTURE.parent.mkdir(exist_ok=True)
+            FIXTURE.write_text(dump({"platform": platform_id(), "runs": record(Path(tmp), run_names())}))
+    fixture = json.loads(FIXTURE.read_text())
     print(f"wrote {FIXTURE}: {len(fixture['runs'])} runs, {sum(len(r) for r in fixture['runs'].values())} rows")

@@ -8,11 +8,11 @@ import pytest
 import torch
 from torch import nn
 
-from ogpo.algos import ALGORITHMS, make_algorithm
+from ogpo.algos import ALGORITHMS, critic_pretrain_steps, make_algorithm
 from ogpo.algos.sac import TanhGaussian, ensemble_value, select_heads
 from ogpo.critics import score_candidates
 from ogpo.buffers import ReplayBuffer
-from ogpo.config import ALGO_PRESETS, build_config
+from ogpo.config import build_config
 from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_expert, bimodal_reward
 from ogpo.policies import make_policy
@@ -68,7 +68,7 @@ def test_registered_with_presets_and_the_papers_verdict():
     for name in BASELINES:
         info = ALGORITHMS[name]
         assert verdicts[name] in info.description and info.policies == ("flow", "diffusion")
-        assert ALGO_PRESETS[name].items() >= {"actor.bc_weight": 0.0, "actor.critic_on_success": False}.items()
+        assert info.switches.items() >= {"actor.bc_weight": 0.0, "actor.critic_on_success": False}.items()
         cfg = build_config("cpu", task="toy-bimodal", algo=name)
         assert cfg.actor.bc_weight == 0.0 and not cfg.actor.critic_on_success
     # QC and EXPO run their code's constant Adam at 3e-4 and tau 0.005; EXPO's updates are full ones.
@@ -461,8 +461,7 @@ def test_qc_trains_its_critic_on_the_demonstrations_before_going_online(tmp_path
     assert pretraining[-1]["critic_pretrain/step"] == 40 and rows.index(pretraining[-1]) < next(
         i for i, r in enumerate(rows) if r["phase"] == "online")
     # -1: as many TD steps as the BC start took (QC's code trains the critic during its whole BC phase)
-    algo = tiny_algo("qc", **{"qc.critic_pretrain_steps": -1})
-    assert algo.critic_pretrain_steps == -1
+    assert critic_pretrain_steps(tiny_algo("qc", **{"qc.critic_pretrain_steps": -1}).cfg) == -1
 
 
 def test_expo_temperature_targets_the_scaled_or_the_unit_edit():
@@ -533,7 +532,7 @@ def test_dsrl_noise_variant_stores_executed_chunks_in_noise_space():
 
 def test_dsrl_noise_variant_learns_from_its_own_chunks_with_clipped_gradients():
     algo = tiny_algo("dsrl")
-    assert algo.noise_space and not algo.scores_action_chunks and algo.critic_grad_clip == 1.0
+    assert algo.noise_space and not ALGORITHMS["dsrl"].has_chunk_critic(algo.cfg) and algo.critic_grad_clip == 1.0
     batch = algo.sample_chunks(16)
     assert batch.actions.shape == (16, algo.policy.chunk_dim) and (batch.length == algo.horizon).all()
     assert tiny_algo("dsrl").update(filled_replay(4, capacity=8))  # its own data, not the replay's

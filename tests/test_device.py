@@ -50,10 +50,9 @@ def test_every_method_updates_and_acts_on_the_device(algo_name, device):
     cfg = build_config("cpu", task="toy-bimodal", algo=algo_name,
                        overrides={**TINY, "train.device": device, "dsrl.variant": "na"})
     algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg, device)
-    replay = algo.make_replay(2, 256, 1, 2) if hasattr(algo, "make_replay") else None
-    replay = device_replay(device) if replay is None else replay
-    if hasattr(algo, "make_replay"):  # Cal-QL keeps Monte-Carlo returns: fill it the same way
-        source = device_replay(device)
+    replay = device_replay(device)
+    if algo_name == "calql":  # Cal-QL's own buffer (`make_replay`) keeps Monte-Carlo returns: fill it the same way
+        source, replay = replay, algo.make_replay(2, 256, 1, 2)
         for row in (0, 1):  # an online row and the demonstration row
             replay.add_episodes(row, source.obs[row, :20], source.actions[row, :20], source.rewards[row, :20],
                                 torch.tensor([10, 20], device=device), torch.tensor([True, False], device=device),

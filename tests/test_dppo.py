@@ -14,7 +14,7 @@ from helpers import assert_groups_equal, same, snapshot
 from ogpo.algos import ALGORITHMS, make_algorithm
 from ogpo.algos.dppo import DPPO, clip_schedule, gae, per_step_log_prob
 from ogpo.buffers import ReplayBuffer
-from ogpo.config import ALGO_PRESETS, build_config
+from ogpo.config import build_config
 from ogpo.envs.registry import get_task
 from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
@@ -127,13 +127,14 @@ def test_registered_with_its_preset_winning_over_task_defaults():
     info = ALGORITHMS["dppo"]
     assert info.cls is DPPO and info.policies == ("diffusion", "flow")
     assert "order of magnitude" in info.description and "fresh rollouts" in info.description
-    assert ALGO_PRESETS["dppo"]["actor.bc_weight"] == 0.0 and not ALGO_PRESETS["dppo"]["actor.critic_on_success"]
+    assert info.switches["actor.bc_weight"] == 0.0 and not info.switches["actor.critic_on_success"]
     # toy-pointmaze's own defaults (utd 0.25, warm-up 500) come before the method switches, so DPPO's win.
     cfg = build_config("cpu", task="toy-pointmaze", algo="dppo")
     assert (cfg.train.utd, cfg.train.warmup_env_steps, cfg.actor.bc_weight, cfg.actor.critic_on_success) == (1.0, 0, 0.0, False)
     assert build_config("paper", task="cube-single", algo="dppo").dppo.rollout_steps == 400
     algo = small_algo()
-    assert not hasattr(algo, "critic") and not algo.acts_with_policy_target  # no Q critic; acts as a composite
+    assert not info.q_critic and algo.critic is None and algo.critic_target is None  # no Q critic: V(s)
+    assert algo.evaluation_policy() is algo  # evaluated as it acts, the composite chain
     assert set(algo.modules()) == {"policy", "value", "base_policy"}
     assert set(small_algo(**{"dppo.ft_steps": 10}).modules()) == {"policy", "value"}  # K = 6 < 10: all fine-tuned
 

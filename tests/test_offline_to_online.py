@@ -19,7 +19,7 @@ from ogpo.algos.calql import CalibratedReplayBuffer, CalQL, calql_penalty, mc_re
 from ogpo.algos.wsrl import WSRL
 from ogpo.buffers import ReplayBuffer
 from ogpo.cli import main
-from ogpo.config import ALGO_PRESETS, build_config
+from ogpo.config import build_config
 from ogpo.critics import critic_loss, td_target
 from ogpo.data import write_demos
 from ogpo.data.demoset import DemoSet
@@ -257,7 +257,7 @@ def test_registered_with_presets_and_the_papers_verdict():
     for name, cls in (("calql", CalQL), ("wsrl", WSRL)):
         info = ALGORITHMS[name]
         assert info.cls is cls and "falls short at the offline-to-online transition" in info.description
-        assert cls.offline_critic_pretraining
+        assert info.critic_pretrain_steps == "calql.critic_pretrain_steps"  # both pretrain by Cal-QL offline
         cfg = build_config("cpu", task="cube-single", algo=name)
         # The OGPO+ actor recipe with vanilla advantages: OGPO+CA differs only in the advantage (and the critic).
         ca = build_config("cpu", task="cube-single", algo="ogpo+ca")
@@ -266,7 +266,7 @@ def test_registered_with_presets_and_the_papers_verdict():
     assert build_config("cpu", task="cube-single", algo="calql").train.demos_in_buffer
     wsrl = build_config("cpu", task="cube-single", algo="wsrl")
     assert not wsrl.train.demos_in_buffer and wsrl.train.warmup_env_steps == 5000 and wsrl.wsrl.utd == 4
-    assert ALGO_PRESETS["calql"]["calql.num_actions"] == 2  # CPU-sized; Cal-QL's 10 is the dataclass default
+    assert ALGORITHMS["calql"].switches["calql.num_actions"] == 2  # CPU-sized; Cal-QL's 10 is the dataclass default
     with pytest.raises(OGPOError, match="demos_in_buffer"):
         tiny_algo("calql", **{"train.demos_in_buffer": False})
     with pytest.raises(OGPOError, match="does not retain"):

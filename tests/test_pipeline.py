@@ -329,23 +329,28 @@ def test_help_shows_the_defaults_that_apply_for_the_given_task_and_algo():
 
 
 def test_method_lists_in_the_help_come_from_the_registry(monkeypatch, capsys):
-    """`--algo` and `--train.algo` list ogpo/algos' registry when the help is shown (a method registered there
-    appears), and building the parser does not import it (it imports torch)."""
+    """`--algo`, `--train.algo`, `ogpo algos` and what configs accept are the registry's (ogpo/algos/registry.py): a
+    method registered there appears in each; reading it imports no torch, so building the parser does not either."""
     import subprocess
     import sys
 
-    from ogpo.algos import ALGORITHMS, OGPO, AlgoInfo
-    from ogpo.config import ALGO_PRESETS, CHOICES
+    from ogpo.algos import ALGORITHMS, MethodSpec
+    from ogpo.config import choices
 
-    assert set(ALGO_PRESETS) == set(ALGORITHMS) == set(CHOICES["train.algo"])  # what configs accept
-    monkeypatch.setitem(ALGORITHMS, "mine", AlgoInfo(OGPO, "a method registered by a user"))
+    assert choices("train.algo") == tuple(ALGORITHMS)  # what configs accept
+    monkeypatch.setitem(ALGORITHMS, "mine", MethodSpec("ogpo.algos.ogpo:OGPO", "a method registered by a user",
+                                                        {"actor.bc_weight": 0.5}))
     for command in ("finetune", "config"):
         with pytest.raises(SystemExit):
             main([command, "--help"])
         text = "".join(capsys.readouterr().out.split())  # argparse wraps lines, even inside words
         assert "--train.algoSTRFine-tuningmethod(`ogpoalgos`describeseach).{" + ",".join(ALGORITHMS) + "}" in text
         assert "describesthem):" + ",".join(ALGORITHMS) in text  # --algo
-    code = "import sys; from ogpo.cli import build_parser; build_parser(['finetune']); assert 'ogpo.algos' not in sys.modules"
+    assert main(["algos"]) == 0 and "mine       [flow|diffusion] [state] a method registered by a user" in \
+        capsys.readouterr().out
+    assert build_config("cpu", task="toy-pointmaze", algo="mine").actor.bc_weight == 0.5  # its switches
+    code = ("import sys; from ogpo.cli import build_parser; build_parser(['finetune']); "
+            "assert 'torch' not in sys.modules and 'ogpo.algos.base' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -224,11 +224,33 @@ def ogpo_pretrain(tmp_path):
 # SIGKILL at any moment: the resumed run's rows equal the uninterrupted run's
 
 
-def cli_finetune(bc_path: Path, run: Path, env: dict | None = None, kill_after_s: float | None = None) -> int:
+KILL_AFTER_FILES = """
+import os, signal, sys
+from ogpo.cli import main
+from ogpo.train import checkpoint
+
+limit, written, write = int(sys.argv[1]), [0], checkpoint._write_group
+
+def write_then_die_at_the_limit(path, tensors):
+    write(path, tensors)
+    written[0] += 1
+    if written[0] == limit:
+        os.kill(os.getpid(), signal.SIGKILL)
+
+checkpoint._write_group = write_then_die_at_the_limit
+sys.exit(main(sys.argv[2:]))
+"""
+"""`ogpo ARGS` in a process that SIGKILLs itself right after writing its N-th checkpoint group file (argv[1]),
+i.e. inside `save_checkpoint`, between two files."""
+
+
+def cli_finetune(bc_path: Path, run: Path, kill_after_files: int | None = None,
+                 kill_after_s: float | None = None) -> int:
     settings = {**RELIABLE, "train.threads": 1}
     flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
-    proc = subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
-                             str(run), *flags], env={**os.environ, **(env or {})}, stderr=subprocess.DEVNULL)
+    ogpo = ["-m", "ogpo.cli"] if kill_after_files is None else ["-c", KILL_AFTER_FILES, str(kill_after_files)]
+    proc = subprocess.Popen([sys.executable, *ogpo, "finetune", "--policy", str(bc_path), "--run-dir", str(run),
+                             *flags], stderr=subprocess.DEVNULL)
     if kill_after_s is not None:
         deadline = time.time() + 120
         while not (run / "checkpoints" / "latest").exists() and time.time() < deadline:
@@ -243,7 +265,7 @@ def test_sigkill_anywhere_then_resume_equals_the_uninterrupted_run(bc, tmp_path)
     assert cli_finetune(bc_path, tmp_path / "full") == 0
     reference = rows(tmp_path / "full")
     # 7 group files per checkpoint: killed after the 10th file, i.e. between two files of the second checkpoint
-    killed_in_save = cli_finetune(bc_path, tmp_path / "in-save", env={checkpoint_module.KILL_AFTER_FILES: "10"})
+    killed_in_save = cli_finetune(bc_path, tmp_path / "in-save", kill_after_files=10)
     killed_mid_run = cli_finetune(bc_path, tmp_path / "mid-run", kill_after_s=1.5)
     assert killed_in_save == killed_mid_run == -signal.SIGKILL
     leftovers = [p.name for p in (tmp_path / "in-save" / "checkpoints").iterdir() if p.name.startswith(".tmp")]

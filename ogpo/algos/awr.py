@@ -10,7 +10,7 @@ write the variants out; the definitions below are those of the authors' public c
     positive:    w = min(exp(A / beta), w_max) * [A > 0]        A <= 0 is not cloned at all
 
 Per actor update: for N_batch replay states draw N_group actions per state from the EMA (old) policy, score them
-with the target critic ensemble and take OGPO's group-mean advantages A (`group_advantages`, so
+with the target critic ensemble and take OGPO's group-mean advantages A (`OGPO.advantages`, so
 `actor.advantage`, `drop_negative` and `group_std_norm` apply unchanged). The loss is
 
     L_AWR = mean_ij w_ij * l_CFM(s_i, a_ij),   l_CFM(s, a) = E_{t~U(0,1), eps~N(0,I)} |v(x_t, t | s) - (a - eps)|^2 / D
@@ -35,7 +35,7 @@ import torch
 from torch import Tensor
 
 from ogpo import OGPOError
-from ogpo.algos.ogpo import OGPO, group_advantages
+from ogpo.algos.ogpo import OGPO
 from ogpo.critics import aggregate
 from ogpo.policies import FlowPolicy, GenerativePolicy
 
@@ -86,7 +86,7 @@ def scored_group(algo: OGPO, obs: Tensor, mode: str) -> tuple[Tensor, Tensor, di
     a, c = algo.cfg.actor, algo.cfg.critic
     actions = algo.policy_target.sample_chain(obs, a.group_size, mode, with_log_prob=False).actions
     q = algo.score_chains(obs, actions)  # [M, B, G]
-    adv = group_advantages(q, a.advantage, c.target_aggregation, a.drop_negative, a.group_std_norm)
+    adv = algo.advantages(q)
     stats = {"actor/adv_abs": adv.abs().mean(), "actor/adv_nonzero": (adv != 0).float().mean(),
              "actor/q_group_std": aggregate(q, c.target_aggregation).std(-1).mean()}
     return actions, adv, stats
@@ -96,13 +96,13 @@ class AWR(OGPO):
     """OGPO(+) whose actor step is advantage-weighted flow matching on its own sampled actions."""
 
     name = "awr"
-    observes_frames = False
 
     def __init__(self, policy, cfg, device="cpu"):
         require_flow(policy, self.name)
         super().__init__(policy, cfg, device)
 
-    def extraction_loss(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def extraction_loss(self, obs: Tensor, frames: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """OGPO's extraction signature; awr learns from state vectors only (its registry entry): frames are None."""
         w = self.cfg.awr
         actions, adv, stats = scored_group(self, obs, w.sample_mode)
         weights = awr_weights(adv, w.variant, w.beta, w.max_weight)

@@ -1,22 +1,24 @@
-"""What every fine-tuning method shares: the acting policy and its EMA target, the critic ensemble and its TD
-update, optimisers, and (de)serialisation. A method file only adds its actor update."""
+"""The method interface (`Method`) and what every fine-tuning method shares (`Algorithm`): the acting policy and
+its EMA target, the critic ensemble and its TD update, optimisers, and (de)serialisation. A method file only adds
+its actor update (and overrides what else differs); its registry entry (`registry.py`) says what it is."""
 
 from __future__ import annotations
 
 import copy
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar, Protocol, runtime_checkable
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from ogpo import OGPOError
+from ogpo.algos.registry import ALGORITHMS, method_spec
 from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
 from ogpo.critics import CriticEnsemble, critic_loss, ema_update, pick, random_head_min, score_candidates, td_target
 from ogpo.encoders import augment_frames
 from ogpo.policies import GenerativePolicy
-from ogpo.policies.base import ConditionalMLP
+from ogpo.policies.base import Actor, ConditionalMLP, set_hidden_precision
 from ogpo.train.timing import PhaseTimer
 
 if TYPE_CHECKING:
@@ -95,48 +97,112 @@ def concat_batches(a: SequenceBatch, b: SequenceBatch) -> SequenceBatch:
     return SequenceBatch(*(joined(name) for name in SequenceBatch.__dataclass_fields__))
 
 
-class Algorithm:
-    """Base of every method: `act`, `update`, `state_dict`, `load_state_dict`.
+@runtime_checkable
+class Method(Actor, Protocol):
+    """What the rest of ogpo calls on a fine-tuning method: the online loop (train/online.py), evaluation, the
+    offline critic pretraining, checkpoints and exports. `Algorithm` implements it on the shared off-policy core;
+    a method subclasses it (or another method) and overrides what differs. What a method *is* (the policy and
+    observation kinds it takes, whether it has a Q critic, its offline critic pretraining) is its registry entry
+    (`registry.py`), which callers read instead of asking the method object.
 
-    An Algorithm also acts like a `GenerativePolicy` for evaluation (`sample`, `horizon`), so methods that do
-    not act with their EMA policy alone (best-of-N, noise or edit policies) are evaluated as they act.
+    The loop, per chunk of env steps: `act` on every running env's observation, step the envs, store the steps in
+    the replay buffer (made by `make_replay`), then `observe` the chunk; after the warm-up, `update` `train.utd`
+    times per env step. Evaluation samples `evaluation_policy()` (an `Actor`), and the acting rule itself through
+    `sample`, as `act` without its side effects.
     """
 
-    critic_grad_clip = 0.0
-    """Gradient-norm clip of the critic's TD steps; 0: none (DSRL's code clips at 1)."""
-    scores_action_chunks = True
-    """The critic scores (state, action chunk) pairs (the Q-vs-Monte-Carlo diagnostic needs it; DSRL's noise critic
-    scores noises)."""
-    observes_frames = False
-    """The method learns from image tasks' frames (OGPO and its variants); the others read state vectors only."""
-    compiled_losses: tuple[str, ...] = ("td_loss",)
+    cfg: RunConfig
+    device: torch.device
+    policy: GenerativePolicy
+    """The GCP being fine-tuned (the BC checkpoint's network)."""
+    timer: PhaseTimer
+    """Seconds of the update's parts; the online loop times its own phases on it too (train/timing.py)."""
+    critic_updates: int
+    """Updates so far (logged as `train/updates`)."""
+
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
+        """The rollout acting rule: normalised obs [n, O] (image tasks: their frames [n, V, Hi, Wi, 3]; None for
+        state tasks, the only ones a method that learns from states takes) -> normalised action chunks [n, D]."""
+
+    def observe(self, chunk: ChunkSteps, replay: ReplayBuffer) -> None:
+        """Each executed chunk, after `act` and after its steps entered `replay`, before `update`."""
+
+    def update(self, replay: ReplayBuffer) -> dict[str, Tensor | float]:
+        """One update (critic, and on its schedule actor) from `replay`; the metrics it logs, averaged per log row
+        over the updates that report each ({} when it had nothing to learn from yet)."""
+
+    def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int,
+                    frame_shape: tuple[int, ...] | None = None) -> ReplayBuffer:
+        """The online loop's replay buffer: one row per training env, plus the demonstrations' row if kept."""
+
+    def evaluation_policy(self) -> Actor:
+        """What `eval/*` scores: a GCP of the method, or the method itself (as it acts)."""
+
+    def pretrain_critic_update(self, demos: ReplayBuffer) -> dict[str, Tensor]:
+        """One offline critic update on the demonstrations (train/critic_pretrain.py), for a method whose registry
+        entry names `critic_pretrain_steps`."""
+
+    def modules(self) -> dict[str, nn.Module]:
+        """Its networks by name; each is a checkpoint group of its own (`state_groups`)."""
+
+    def acting_modules(self) -> tuple[str, ...]:
+        """The names of `modules()` that `act` and `evaluation_policy()` read: what a policy export keeps."""
+
+    def state_dict(self) -> dict:
+        """Everything a resumed run needs: one entry per name of `modules()` (its network's state) and the rest
+        (optimisers, counters, a method's own data), which checkpoints keep as the group "algo"."""
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore what `state_dict` returned."""
+
+
+def state_groups(algo: Method) -> dict[str, dict]:
+    """`algo.state_dict()` as checkpoint groups: one per network of `modules()` (evaluation and export read those
+    alone), then "algo" with the rest."""
+    state = algo.state_dict()
+    return {**{name: state.pop(name) for name in algo.modules()}, "algo": state}
+
+
+def load_state_groups(algo: Method, groups: dict[str, dict]) -> None:
+    """Restore `algo` from the checkpoint groups `state_groups` wrote."""
+    algo.load_state_dict({**groups["algo"], **{name: groups[name] for name in algo.modules()}})
+
+
+class Algorithm:
+    """The shared core of every method (`Method`): the EMA policy acts, by best-of-N under the target critic; the
+    critic ensemble learns by TD; the actor update is the method's (`update_actor`).
+
+    An Algorithm is also an `Actor` (`sample`, `horizon`): methods that do not act with their EMA policy alone
+    (best-of-N, noise or edit policies) are evaluated as they act.
+    """
+
+    compiled_losses: ClassVar[tuple[str, ...]] = ("td_loss",)
     """Methods returning a loss that `train.compile inductor` compiles as one graph each (`compile_networks`)."""
-    acts_with_policy_target = True
-    """`act` samples the EMA policy (best-of-N under the critic when `actor.act_best_of_n` > 1) and evaluation
-    samples a GCP alone (`train.eval_policy`), so a checkpoint's policy network reproduces the evaluated policy.
-    False for methods that act and are evaluated through more than a GCP (noise or edit policies, DPPO)."""
 
     def __init__(self, policy: GenerativePolicy, cfg: RunConfig, device: torch.device | str = "cpu"):
         self.cfg, self.device = cfg, torch.device(device)
-        if policy.encoder is not None and not self.observes_frames:
-            raise OGPOError(f"{type(self).__name__} learns from state vectors only, and this task observes camera "
-                            "frames; fine-tune image tasks with ogpo, ogpo+ or ogpo+ca")
         self.policy = policy.to(self.device)
         self.policy_target = copy.deepcopy(self.policy).requires_grad_(False)
+        """The EMA (old) policy: it acts, samples the TD targets' next actions and OGPO's chains."""
         # An image task's critics get their own encoder (critic.obs image), read the actor's encoder features
         # (shared: the online critic the online actor's, the target critic the EMA actor's), or the full state.
         critic_obs = cfg.critic.obs if policy.encoder is not None else "full_state"
-        self.critic = CriticEnsemble(policy.obs_dim, policy.chunk_dim, cfg.critic,
-                                     policy.encoder.fresh_copy() if critic_obs == "image" else None,
-                                     policy.encoder.out_dim if critic_obs == "shared" else None).to(self.device)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.critic: CriticEnsemble | None = CriticEnsemble(
+            policy.obs_dim, policy.chunk_dim, cfg.critic,
+            policy.encoder.fresh_copy() if critic_obs == "image" else None,
+            policy.encoder.out_dim if critic_obs == "shared" else None).to(self.device)
+        """The Q ensemble; None for a method without one (its registry entry's `q_critic`: DPPO)."""
+        self.critic_target: CriticEnsemble | None = copy.deepcopy(self.critic).requires_grad_(False)
         if critic_obs == "shared":
             self.critic.read_features_of(self.policy.encoder)
             self.critic_target.read_features_of(self.policy_target.encoder)
         # Fused AdamW updates all tensors in one kernel (2-3x faster than the per-parameter loop on CPU too).
-        self.critic_opt = torch.optim.AdamW(self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay,
-                                            fused=True)
+        self.critic_opt: torch.optim.Optimizer | None = torch.optim.AdamW(
+            self.critic.parameters(), lr=cfg.critic.lr, weight_decay=cfg.critic.weight_decay, fused=True)
         self.actor_opt = torch.optim.AdamW(self.policy.parameters(), lr=cfg.actor.lr, weight_decay=0.0, fused=True)
+        self.critic_grad_clip = 0.0
+        """Gradient-norm clip of the critic's TD steps; 0: none (DSRL's code clips at 1)."""
         self.critic_updates = 0
         self.actor_updates = 0
         self.timer = PhaseTimer()
@@ -157,37 +223,41 @@ class Algorithm:
         q = random_head_min(score_candidates(self.critic_target, obs, candidates, frames), a.act_heads, generator)
         return pick(candidates, q.argmax(-1))
 
-    def evaluation_policy(self) -> GenerativePolicy | "Algorithm":
-        """What the main evaluation samples: the online or EMA GCP (`train.eval_policy`), or for methods that act
-        through more than a GCP the method itself (as it acts)."""
-        if not self.acts_with_policy_target:
-            return self
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
+        """The acting rule as an `Actor` (evaluation of `eval_acting/*`); a method whose `act` keeps state for
+        `observe` (DSRL, DPPO) samples without it."""
+        return self.act(obs, mode, generator, frames)
+
+    @property
+    def horizon(self) -> int:
+        return self.policy.horizon
+
+    def evaluation_policy(self) -> Actor:
+        """What the main evaluation samples: the online or EMA GCP (`train.eval_policy`), so a checkpoint's policy
+        network reproduces the evaluated policy. Methods that act and are evaluated through more than a GCP (noise
+        or edit policies, DPPO) return themselves."""
         return self.policy if self.cfg.train.eval_policy == "online" else self.policy_target
 
     def acting_modules(self) -> tuple[str, ...]:
         """The networks (names of `modules()`) that `act` (the rollout acting rule) and `evaluation_policy()` read:
         what a policy export keeps (deploy.py). Here the EMA policy, with the target critic when best-of-N ranks
         its samples, and the evaluated GCP; the online critic only learns. A method that acts through more than a
-        GCP names its own (without that, all of them)."""
-        if not self.acts_with_policy_target:
-            return tuple(self.modules())
+        GCP names its own."""
         used = {"policy_target", "policy" if self.cfg.train.eval_policy == "online" else "policy_target"}
         if self.cfg.actor.act_best_of_n > 1:
             used.add("critic_target")
         return tuple(name for name in self.modules() if name in used)
 
-    def observe(self, chunk: "ChunkSteps", replay: ReplayBuffer | None = None) -> None:
+    def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int,
+                    frame_shape: tuple[int, ...] | None = None) -> ReplayBuffer:
+        """The online loop's replay buffer (`frame_shape`: image tasks keep each step's frames too); a method whose
+        buffer keeps more per step (Cal-QL: Monte-Carlo returns) returns its own."""
+        return ReplayBuffer(num_rows, capacity, obs_dim, act_dim, self.device, frame_shape=frame_shape)
+
+    def observe(self, chunk: ChunkSteps, replay: ReplayBuffer) -> None:
         """Called by the online loop with every executed chunk (after `act`, before `update`); off-policy methods
         learn from the replay buffer instead and ignore it. On-policy methods (DPPO) keep their rollouts here."""
-
-    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
-               frames: Tensor | None = None) -> Tensor:
-        # methods that read states only override `act` without frames
-        return self.act(obs, mode, generator) if frames is None else self.act(obs, mode, generator, frames)
-
-    @property
-    def horizon(self) -> int:
-        return self.policy.horizon
 
     def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         """Target-critic values [M', B] of the next action chunk and how to combine the heads (no autograd)."""
@@ -199,17 +269,11 @@ class Algorithm:
         """DrQ's random shift of a training batch's frames (`policy.image_shift` pixels); None stays None."""
         return augment_frames(frames, self.cfg.policy.image_shift)
 
-    offline_critic_pretraining = False
-    """`finetune` first trains the critic on the demonstrations (train/critic_pretrain.py) for
-    `configured_critic_pretrain_steps(cfg)` updates of `pretrain_critic_update` (calql, wsrl, qc)."""
-
-    @staticmethod
-    def configured_critic_pretrain_steps(cfg: RunConfig) -> int:
-        return 0
-
-    @property
-    def critic_pretrain_steps(self) -> int:
-        return self.configured_critic_pretrain_steps(self.cfg)
+    def pretrain_critic_update(self, demos: ReplayBuffer) -> dict[str, Tensor]:
+        """One TD step on a batch of demonstration sequences (train/critic_pretrain.py; counters untouched): QC's
+        offline phase. Cal-QL's is its calibrated CQL step."""
+        c = self.cfg.critic
+        return self.td_step(demos.sample(c.batch_size, self.policy.horizon, c.discount))
 
     def bootstrap(self, batch: SequenceBatch) -> Tensor:
         """The TD target's factor on the next value [B]: gamma^L * (1 - terminal) (EXPO's code: gamma once)."""
@@ -255,9 +319,8 @@ class Algorithm:
 
     def td_loss(self, batch: SequenceBatch) -> tuple[Tensor, Tensor, Tensor]:
         """The critics' TD loss on `batch`, their values q [M, B] and the targets [B]."""
-        with torch.no_grad():  # methods that read states only override target_next_q without frames
-            next_q, how = (self.target_next_q(batch.next_obs) if batch.next_images is None else
-                           self.target_next_q(batch.next_obs, self.augment(batch.next_images)))
+        with torch.no_grad():
+            next_q, how = self.target_next_q(batch.next_obs, self.augment(batch.next_images))
             target = td_target(batch.reward_sum, self.bootstrap(batch), next_q, how)
         # the privileged (full-state) critic ignores frames, so they are not augmented for it
         frames = self.augment(batch.images) if batch.images is not None and self.critic.reads_frames else None
@@ -291,7 +354,8 @@ class Algorithm:
         self.actor_updates += 1
         return grad_norm
 
-    def update_actor(self, replay: ReplayBuffer) -> dict[str, float]:
+    def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
+        """The method's actor step from `replay`, and its metrics."""
         raise NotImplementedError
 
     def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:
@@ -323,3 +387,23 @@ class Algorithm:
         self.actor_opt.load_state_dict(state["actor_opt"])
         self.critic_updates = int(state["counters"]["critic_updates"])
         self.actor_updates = int(state["counters"]["actor_updates"])
+
+
+def make_algorithm(policy: GenerativePolicy, cfg: RunConfig, device: torch.device | str = "cpu",
+                   training: bool = True) -> Algorithm:
+    """The method `cfg.train.algo` names (its registry entry) around `policy`; `training` False (evaluation,
+    export) leaves it uncompiled. A policy kind or an image task the method does not take is refused here."""
+    name, spec = cfg.train.algo, method_spec(cfg.train.algo)
+    if cfg.policy.kind not in spec.policies:
+        raise OGPOError(f"--algo {name} does not take a {cfg.policy.kind} policy; it accepts "
+                        f"{', '.join(spec.policies)}")
+    if policy.encoder is not None and "frames" not in spec.observations:
+        image_methods = [other for other, entry in ALGORITHMS.items() if "frames" in entry.observations]
+        raise OGPOError(f"{name} learns from state vectors only, and this task observes camera frames; fine-tune "
+                        f"image tasks with {', '.join(image_methods[:-1])} or {image_methods[-1]}")
+    algo = spec.cls(policy, cfg, device)
+    for module in algo.modules().values():
+        set_hidden_precision(module, cfg.train.precision, algo.device)
+    if training:
+        compile_networks(algo, resolve_compile(cfg.train.compile, cfg.train.env_steps, algo.device))
+    return algo

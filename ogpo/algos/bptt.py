@@ -53,9 +53,9 @@ class BPTT(OGPO):
     """OGPO(+) whose actor step is the pathwise gradient of the critic through the denoising chain."""
 
     name = "bptt"
-    observes_frames = False
 
-    def extraction_loss(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def extraction_loss(self, obs: Tensor, frames: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """OGPO's extraction signature; bptt learns from state vectors only (its registry entry): frames are None."""
         b = self.cfg.bptt
         if b.critic not in ("online", "target"):
             raise ValueError(f"bptt.critic must be 'online' or 'target', got {b.critic!r}")

@@ -159,8 +159,6 @@ class CalQL(OGPO):
     with the demonstrations mixed into every critic batch."""
 
     name = "calql"
-    offline_critic_pretraining = True
-    """`finetune` runs `train/critic_pretrain.py` on the demonstrations before the first evaluation."""
 
     def __init__(self, policy, cfg, device: torch.device | str = "cpu"):
         super().__init__(policy, cfg, device)
@@ -173,11 +171,8 @@ class CalQL(OGPO):
         if not 0.0 <= self.cfg.calql.mixing_ratio < 1.0:
             raise OGPOError(f"calql.mixing_ratio must be in [0, 1), got {self.cfg.calql.mixing_ratio}")
 
-    @staticmethod
-    def configured_critic_pretrain_steps(cfg) -> int:
-        return cfg.calql.critic_pretrain_steps
-
-    def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
+    def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int,
+                    frame_shape: tuple[int, ...] | None = None) -> ReplayBuffer:
         """The online loop's replay buffer: one that knows each finished episode's Monte-Carlo returns."""
         return CalibratedReplayBuffer(num_rows, capacity, obs_dim, act_dim, self.cfg.critic.discount, self.device)
 

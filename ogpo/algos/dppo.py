@@ -31,7 +31,7 @@ x_{k+1} ~ N(step_mean(x_k, k | s), step_std[k]^2 I). DPPO runs PPO over both lev
 
 There is no Q critic, no EMA actor and no replay learning: the shared `Algorithm.update` (critic TD step) is
 replaced entirely. The acting policy is the composite (base steps, then fine-tuned steps), so evaluation goes
-through the algorithm (`acts_with_policy_target = False`). The paper's verdict: on-policy updates need fresh
+through the algorithm (`evaluation_policy` is the method itself). The paper's verdict: on-policy updates need fresh
 rollouts and the effective horizon grows from T to K x T; OGPO+ reaches high success an order of magnitude
 sooner in env steps.
 """
@@ -125,7 +125,6 @@ def explained_variance(prediction: Tensor, target: Tensor) -> float:
 
 class DPPO(Algorithm):
     name = "dppo"
-    acts_with_policy_target = False
 
     def __init__(self, policy: GaussianChainPolicy, cfg, device="cpu"):
         super().__init__(policy, cfg, device)
@@ -136,8 +135,10 @@ class DPPO(Algorithm):
             if getattr(d, name) < 1:
                 raise OGPOError(f"dppo.{name} must be at least 1, got {getattr(d, name)}")
         policy.check_log_prob_defined()
-        # No Q critic, no EMA target: free what the shared constructor built and act with the current policy.
-        del self.critic, self.critic_target, self.critic_opt
+        # No Q critic (its registry entry: q_critic False) and no EMA target: it acts with the current policy. The
+        # shared constructor's ensemble is dropped here rather than not built, because its initialisation draws
+        # from the torch RNG that the value network and the rollouts below continue (seeded runs stay as they were).
+        self.critic = self.critic_target = self.critic_opt = None
         self.policy_target = self.policy
         self.num_envs = cfg.train.num_envs
         self.ft_steps = min(d.ft_steps, policy.num_steps)
@@ -185,7 +186,8 @@ class DPPO(Algorithm):
         return torch.stack(latents, 1)
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
         """Chunks [n, D] from the current policy; in `sde` mode the chains are kept for `observe`."""
         latents = self.sample_latents(obs, mode, generator)
         if mode == "sde":
@@ -193,9 +195,13 @@ class DPPO(Algorithm):
         return latents[:, -1].clamp(-1.0, 1.0)
 
     @torch.no_grad()
-    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
         """Evaluation: the same composite policy as `act`, without touching the rollout."""
         return self.sample_latents(obs, mode, generator)[:, -1].clamp(-1.0, 1.0)
+
+    def evaluation_policy(self) -> "DPPO":
+        return self  # the composite of frozen base and fine-tuned steps
 
     def acting_modules(self) -> tuple[str, ...]:
         return tuple(name for name in self.modules() if name != "value")  # V(s) only trains the policy

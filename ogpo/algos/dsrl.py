@@ -62,17 +62,14 @@ class DSRL(OffPolicyBaseline):
             self.extra_modules["noise_critic"] = self.noise_critic
             self.extra_optimizers["noise_critic_opt"] = self.noise_critic_opt
 
-    @property
-    def scores_action_chunks(self) -> bool:
-        return not self.noise_space
-
     @torch.no_grad()
     def steer(self, obs: Tensor, noise: Tensor) -> Tensor:
         """The frozen GCP's chunk [B, D] for initial noise [B, D] (deterministic ODE denoising)."""
         return self.policy.denoise(obs, noise, "ode")
 
     @torch.no_grad()
-    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
         """GCP(s, w): w ~ pi_W(s) when exploring (`sde`); for `ode` (evaluation) a draw too, or with
         `dsrl.eval_noise mode` pi_W's mode s*tanh(mu)."""
         return self.steer(obs, self._noise(obs, mode, generator))
@@ -82,12 +79,16 @@ class DSRL(OffPolicyBaseline):
         return self.noise_policy(obs, deterministic=deterministic, generator=generator)[0]
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
         """As `sample`; in the noise variant the rollout's noises are kept for `observe`."""
         noise = self._noise(obs, mode, generator)
         if self.noise_space and mode == "sde":
             self._pending = (obs.detach().clone(), noise.clone())
         return self.steer(obs, noise)
+
+    def evaluation_policy(self) -> "DSRL":
+        return self  # the steered GCP, as it acts
 
     def acting_modules(self) -> tuple[str, ...]:
         return ("policy", "noise_policy")  # the frozen GCP steered by the noise policy, acting and evaluated
@@ -122,7 +123,7 @@ class DSRL(OffPolicyBaseline):
             self.chunks[k][slots] = new[k]
         self.num_chunks += len(envs)
 
-    def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
+    def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         d = self.cfg.dsrl
         noise, log_prob = self.noise_policy(next_obs)
         if self.noise_space:

@@ -78,7 +78,8 @@ class EXPO(OffPolicyBaseline):
         return pick(candidates, q.argmax(-1))
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
         """Best of base and edited samples; `ode` samples the base by ODE and takes the edit policy's mode."""
         return self.select(obs, self.candidates(self.policy_target, obs, mode, generator), generator)
 
@@ -88,7 +89,7 @@ class EXPO(OffPolicyBaseline):
     def acting_modules(self) -> tuple[str, ...]:
         return ("policy_target", "critic_target", "edit_policy")  # EMA base, its edits, ranked by the target critic
 
-    def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
+    def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         c = self.cfg.critic
         actions = self.select(next_obs, self.candidates(self.policy_target, next_obs, c.target_sample_mode))
         return select_heads(self.critic_target(next_obs, actions), self.cfg.expo.num_min_qs, c.target_aggregation)

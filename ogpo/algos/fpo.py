@@ -61,13 +61,13 @@ class FPO(OGPO):
     """OGPO(+) whose actor step is PPO on FPO's CFM-loss ratio instead of the denoising-chain ratio."""
 
     name = "fpo"
-    observes_frames = False
 
     def __init__(self, policy, cfg, device="cpu"):
         require_flow(policy, self.name)
         super().__init__(policy, cfg, device)
 
-    def extraction_loss(self, obs: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+    def extraction_loss(self, obs: Tensor, frames: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """OGPO's extraction signature; fpo learns from state vectors only (its registry entry): frames are None."""
         f = self.cfg.fpo
         actions, adv, stats = scored_group(self, obs, f.sample_mode)
         t, noise = draw_flow_matching_noise(actions, f.num_samples)  # the same draws for new and old

@@ -53,7 +53,6 @@ def ppo_clip_loss(log_prob: Tensor, old_log_prob: Tensor, adv: Tensor, clip_eps:
 
 class OGPO(Algorithm):
     name = "ogpo"
-    observes_frames = True
     compiled_losses = ("td_loss", "extraction_loss")
 
     def score_chains(self, obs: Tensor, actions: Tensor, frames: Tensor | None = None) -> Tensor:
@@ -61,11 +60,19 @@ class OGPO(Algorithm):
         with torch.no_grad():
             return score_candidates(self.critic_target, obs, actions, frames)
 
+    def advantages(self, q: Tensor) -> Tensor:
+        """Advantages [B, G] of the chains from their target-critic scores q [M, B, G] (`actor.advantage`, with the
+        ablation switches); `ogpo_rank.py` replaces this alone."""
+        a = self.cfg.actor
+        return group_advantages(q, a.advantage, self.cfg.critic.target_aggregation, a.drop_negative, a.group_std_norm)
+
     def extraction_loss(self, obs: Tensor, frames: Tensor | None = None) -> tuple[Tensor, dict[str, Tensor]]:
+        """The actor loss at replay states obs [B, O] (image tasks: their augmented frames) and its statistics; the
+        other extractions (awr, fpo, bptt) replace this."""
         a, c = self.cfg.actor, self.cfg.critic
         chain = self.policy_target.sample_chain(obs, a.group_size, "sde", frames=frames)
         q = self.score_chains(obs, chain.actions, frames)  # [M, B, G]
-        adv = group_advantages(q, a.advantage, c.target_aggregation, a.drop_negative, a.group_std_norm)
+        adv = self.advantages(q)
         stats = {"actor/adv_abs": adv.abs().mean(), "actor/adv_nonzero": (adv != 0).float().mean(),
                  "actor/q_group_std": aggregate(q, c.target_aggregation).std(-1).mean()}
         if a.extraction == "best_of_n":
@@ -86,7 +93,7 @@ class OGPO(Algorithm):
     def update_actor(self, replay: ReplayBuffer) -> dict[str, Tensor]:
         a = self.cfg.actor
         obs, frames = replay.sample_states(a.num_states)
-        loss, stats = self.extraction_loss(obs) if frames is None else self.extraction_loss(obs, self.augment(frames))
+        loss, stats = self.extraction_loss(obs, self.augment(frames))
         stats["actor/extraction_loss"] = loss.detach()
         if a.bc_weight > 0:
             bc = self.success_bc_loss(replay)

@@ -11,7 +11,7 @@ As the authors ran it (OGPO_public `ogpo/agents/qc.py`, `scripts/qc/*.sh`), each
 - the critic is trained by TD on the demonstrations before going online (`qc.critic_pretrain_steps`; their code
   trains it jointly with BC, "so Q-values are meaningful"), so online training does not start from a random,
   optimistic critic;
-- constant Adam at 3e-4, tau 0.005, 10 critics (`ALGO_PRESETS`), N = 32 (square: 8, the task defaults);
+- constant Adam at 3e-4, tau 0.005, 10 critics (its registry switches), N = 32 (square: 8, the task defaults);
 - evaluation scores the plain ODE of the BC flow (`qc.evaluate bc`); `eval_acting/*` scores best-of-N.
 The QC paper keeps the demonstrations in the buffer: `--train.demos_in_buffer true`. The paper's verdict:
 supervised extraction of the best sample cannot learn new behaviour; it concentrates on one mode and plateaus.
@@ -28,17 +28,10 @@ from ogpo.critics import aggregate, pick, score_candidates
 
 
 class QC(OffPolicyBaseline):
+    """Its offline phase is the shared `pretrain_critic_update` (TD on the demonstrations), for
+    `qc.critic_pretrain_steps` updates (its registry entry)."""
+
     name = "qc"
-    offline_critic_pretraining = True
-
-    @staticmethod
-    def configured_critic_pretrain_steps(cfg) -> int:
-        return cfg.qc.critic_pretrain_steps
-
-    def pretrain_critic_update(self, demos: ReplayBuffer) -> dict[str, Tensor]:
-        """One TD step on a batch of demonstration sequences (train/critic_pretrain.py; counters untouched)."""
-        c = self.cfg.critic
-        return self.td_step(demos.sample(c.batch_size, self.policy.horizon, c.discount))
 
     @torch.no_grad()
     def best_of_n(self, obs: Tensor, critic: nn.Module, generator: torch.Generator | None = None) -> Tensor:
@@ -50,7 +43,8 @@ class QC(OffPolicyBaseline):
         return pick(candidates, q.argmax(-1))
 
     @torch.no_grad()
-    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None) -> Tensor:
+    def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+            frames: Tensor | None = None) -> Tensor:
         return self.best_of_n(obs, self.critic, generator)
 
     def evaluation_policy(self):
@@ -59,7 +53,7 @@ class QC(OffPolicyBaseline):
     def acting_modules(self) -> tuple[str, ...]:
         return ("policy", "critic")  # best-of-N of the BC actor under the online critic; evaluation: that actor
 
-    def target_next_q(self, next_obs: Tensor) -> tuple[Tensor, str]:
+    def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         actions = self.best_of_n(next_obs, self.critic)
         return self.critic_target(next_obs, actions), self.cfg.critic.target_aggregation
 

@@ -128,9 +128,8 @@ class SACTrainer:
 class OffPolicyBaseline(Algorithm):
     """`Algorithm` with extra networks / optimisers that `modules()`, `state_dict()` and `load_state_dict()`
     include (register them in `extra_modules` and `extra_optimizers`); subclasses override `act` and the TD
-    bootstrap `target_next_q`."""
-
-    acts_with_policy_target = False
+    bootstrap `target_next_q`, and since they act through more than the EMA GCP, what they are evaluated by
+    (`evaluation_policy`) and what acting reads (`acting_modules`)."""
 
     def __init__(self, policy, cfg, device="cpu"):
         super().__init__(policy, cfg, device)

@@ -48,9 +48,7 @@ class WSRL(CalQL):
             raise OGPOError(f"wsrl's warm-up (train.warmup_env_steps {t.warmup_env_steps}) covers the whole run "
                             f"(train.env_steps {t.env_steps}), so no update would run; lower train.warmup_env_steps")
 
-    def make_replay(self, num_rows: int, capacity: int, obs_dim: int, act_dim: int) -> ReplayBuffer:
-        return ReplayBuffer(num_rows, capacity, obs_dim, act_dim, self.device)  # online TD needs no MC returns
-
+    make_replay = Algorithm.make_replay  # a plain buffer: online TD needs no Monte-Carlo returns
     update_critic = Algorithm.update_critic  # plain TD (half from the success buffer with actor.critic_on_success)
 
     def update(self, replay: ReplayBuffer) -> dict[str, Tensor]:

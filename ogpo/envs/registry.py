@@ -269,9 +269,9 @@ def _gym_task(spec: str) -> Task:
 def _task_from_spec(spec: str) -> Task:
     if spec.startswith("gym:"):
         return _gym_task(spec)
-    from ogpo.config import import_spec
+    from ogpo.config import import_object
 
-    factory = import_spec(spec, "task", "the module must be importable (on PYTHONPATH) and define a function "
+    factory = import_object(spec, "task", "the module must be importable (on PYTHONPATH) and define a function "
                                         "returning a Task")
     task = factory()
     if not isinstance(task, Task):

@@ -223,7 +223,7 @@ def _task_from_env_meta(task: Task, env_args: dict) -> Task:
 
 # The baselines' launch scripts (OGPO_public scripts/<method>/{square,toolhang,transport}.sh) where they differ from
 # the method's defaults; lift and can have no scripts and take square's. CPU runs keep EXPO at one full update per
-# env step (ALGO_PRESET_SCALES) and the cpu preset's network sizes.
+# env step (the method registry's `by_preset`, ogpo/algos/registry.py) and the cpu preset's network sizes.
 _SQUARE_LIKE = {"qc": both_presets({"qc.best_of_n": 8, "qc.clone": "success"}), "expo": {"paper": {"train.utd": 20.0}},
                 "dsrl": both_presets({"dsrl.noise_action_scale": 1.0, "critic.tau": 0.05, "train.utd": 1.0})}
 # OGPO's own scripts (scripts/ogpo/{square,toolhang,transport}.sh): conservative advantages on all three, critic

@@ -2,7 +2,7 @@
 
 from ogpo import OGPOError
 from ogpo.config import PolicyConfig
-from ogpo.policies.base import Chain, GenerativePolicy
+from ogpo.policies.base import Actor, Chain, GenerativePolicy
 from ogpo.policies.diffusion import DiffusionPolicy
 from ogpo.policies.flow import FlowPolicy
 
@@ -29,4 +29,4 @@ def task_policy(task, cfg: PolicyConfig) -> GenerativePolicy:
     return make_policy(task.obs_dim, task.act_dim, cfg, task.frame_shape, task.actor_state)
 
 
-__all__ = ["Chain", "DiffusionPolicy", "FlowPolicy", "GenerativePolicy", "make_policy", "task_policy"]
+__all__ = ["Actor", "Chain", "DiffusionPolicy", "FlowPolicy", "GenerativePolicy", "make_policy", "task_policy"]

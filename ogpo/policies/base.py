@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol, runtime_checkable
 
 import torch
 import torch.nn.functional as F
@@ -16,6 +17,22 @@ from torch import Tensor, nn
 
 from ogpo import OGPOError
 from ogpo.config import network_factory
+
+
+@runtime_checkable
+class Actor(Protocol):
+    """Anything that acts: what evaluation (`train/evaluate.py`) and a deployed `Policy` sample. A GCP, or a
+    fine-tuning method that acts through more than its GCP (best-of-N under Q, noise or edit policies, DPPO's
+    composite chain; `Method.evaluation_policy`)."""
+
+    @property
+    def horizon(self) -> int:
+        """Actions H per chunk: a chunk [D] is H actions of the env's size, executed open-loop."""
+
+    def sample(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
+               frames: Tensor | None = None) -> Tensor:
+        """Normalised obs [B, O] (image tasks: with their uint8 frames [B, V, Hi, Wi, 3]; else None) -> normalised
+        action chunks [B, D] in [-1, 1], sampled by `mode` (ode: deterministic, sde) with noise from `generator`."""
 
 
 @dataclass

@@ -18,7 +18,6 @@ import hashlib
 import json
 import os
 import shutil
-import signal
 import sys
 import tempfile
 from dataclasses import dataclass, field
@@ -89,19 +88,9 @@ def file_digest(path: Path) -> dict[str, Any]:
     return {"sha256": digest.hexdigest(), "bytes": path.stat().st_size}
 
 
-KILL_AFTER_FILES = "OGPO_TEST_KILL_AFTER_FILES"
-"""Fault-injection hook for tests: with this environment variable set to N, the process SIGKILLs itself right
-after writing its N-th checkpoint group file, i.e. inside `save_checkpoint` between two files."""
-_files_written = 0
-
-
 def _write_group(path: Path, tensors: dict[str, Tensor]) -> None:
-    """Write one group file (the seam tests patch to simulate a full disk, or kill between two files)."""
-    global _files_written
+    """Write one group file: the seam tests replace to simulate a full disk, or a kill between two files."""
     save_file(tensors, path)
-    _files_written += 1
-    if os.environ.get(KILL_AFTER_FILES) == str(_files_written):
-        os.kill(os.getpid(), signal.SIGKILL)
 
 
 def save_checkpoint(root: Path, name: str, groups: dict[str, Any], meta: dict, keep: int = 0) -> Path:

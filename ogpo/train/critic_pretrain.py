@@ -1,12 +1,12 @@
 """Offline critic pretraining on the demonstrations, for methods that warm-start their critic (calql, wsrl, qc).
 
-`finetune` calls `pretrain_critic` once, before the first evaluation, for an Algorithm whose
-`offline_critic_pretraining` is true (and its configured step count is not 0); a resumed run skips it (its checkpoint already holds the critic). The
-method supplies the update (`algo.pretrain_critic_update(demo_buffer)`, e.g. Cal-QL's calibrated CQL step) and
-its length (`algo.critic_pretrain_steps`); this module owns the data and the logging. The demonstrations are
-sampled as the online loop samples its replay buffer (H-step sequences, chunked TD), from a buffer that also
-knows every step's Monte-Carlo return-to-go. Only the critic (and its EMA target) change; the actor stays the
-clip-BC policy. Twenty rows of mean metrics go to metrics.jsonl with phase "critic_pretrain" at env step 0.
+`finetune` calls `pretrain_critic` once, before the first evaluation, for a method whose registry entry names a
+`critic_pretrain_steps` key (and that count is not 0: `registry.critic_pretrain_steps`); a resumed run skips it
+(its checkpoint already holds the critic). The method supplies the update (`algo.pretrain_critic_update(buffer)`:
+a TD step, or Cal-QL's calibrated CQL step), the loop its length; this module owns the data and the logging. The
+demonstrations are sampled as the online loop samples its replay buffer (H-step sequences, chunked TD), from a
+buffer that also knows every step's Monte-Carlo return-to-go. Only the critic (and its EMA target) change; the
+actor stays the clip-BC policy. Twenty rows of mean metrics go to metrics.jsonl with phase "critic_pretrain" at env step 0.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import torch
 from tqdm import tqdm
 
 from ogpo import OGPOError
-from ogpo.algos.base import Algorithm
+from ogpo.algos.base import Method
 from ogpo.algos.calql import CalibratedReplayBuffer
 from ogpo.data.demoset import DemoSet
 from ogpo.normalization import Normalizer
@@ -38,15 +38,13 @@ def demo_buffer(demos: DemoSet, normalizer: Normalizer, gamma: float, device: to
     return buffer
 
 
-def pretrain_critic(algo: Algorithm, demos: DemoSet | None, normalizer: Normalizer, run: RunDir | None = None,
-                    steps: int | None = None, progress: bool = True) -> dict:
-    """Run `steps` (default `algo.critic_pretrain_steps`) offline critic updates on `demos`; returns the last
-    logged means (and `steps`)."""
-    name = getattr(algo, "name", type(algo).__name__)
+def pretrain_critic(algo: Method, demos: DemoSet | None, normalizer: Normalizer, run: RunDir | None = None, *,
+                    steps: int, progress: bool = True) -> dict:
+    """Run `steps` offline critic updates on `demos`; returns the last logged means (and `steps`)."""
+    name = algo.cfg.train.algo
     if demos is None or demos.num_episodes == 0:
         raise OGPOError(f"{name} pretrains its critic offline on the demonstrations, but none were given: pass "
                         f"--demos (default: the BC run's own demonstration file)")
-    steps = algo.critic_pretrain_steps if steps is None else steps
     if steps <= 0:
         return {"steps": 0}
     buffer = demo_buffer(demos, normalizer, algo.cfg.critic.discount, algo.device)

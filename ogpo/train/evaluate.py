@@ -16,13 +16,14 @@ import torch
 from torch import Tensor
 
 from ogpo import OGPOError
-from ogpo.algos import Algorithm, make_algorithm
+from ogpo.algos.base import Method, make_algorithm
 from ogpo.buffers import with_success_bonus
 from ogpo.config import RunConfig
+from ogpo.encoders import frames_tensor
 from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
-from ogpo.policies import GenerativePolicy, task_policy
+from ogpo.policies import Actor, task_policy
 from ogpo.train.checkpoint import load_checkpoint, load_intact
 from ogpo.train.timing import PhaseTimer
 from ogpo.video import VideoRequest
@@ -59,11 +60,11 @@ class ValueProbe:
 
 
 @torch.no_grad()
-def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Normalizer, episodes: int, num_envs: int,
+def evaluate(task: Task, policy: Actor, normalizer: Normalizer, episodes: int, num_envs: int,
              seed: int, mode: str = "ode", device: torch.device | str = "cpu", envs: VecEnv | None = None,
              probe: ValueProbe | None = None, video: VideoRequest | None = None, timer: PhaseTimer | None = None,
              phase: str = "eval") -> dict[str, float]:
-    """`policy` is anything with `sample(obs, mode, generator)` and `horizon`: a GCP, or an Algorithm that acts
+    """`policy` is an `Actor` (`sample(obs, mode, generator, frames)` and `horizon`): a GCP, or a method that acts
     with more than its GCP. Pass `envs` (from `make_eval_envs`) to reuse simulators; they are reset to the same
     seeds. With `probe`, every executed chunk is also scored for the Q-vs-Monte-Carlo diagnostic; with `video`
     (and render envs), the first episodes are filmed. With `timer`, the seconds spent simulating and sampling
@@ -86,12 +87,8 @@ def evaluate(task: Task, policy: GenerativePolicy | Algorithm, normalizer: Norma
         running = np.flatnonzero(envs.running)
         with timer(f"{phase}/policy"):
             obs = normalizer.obs(envs.obs[running], device)
-            if envs.frames is None:
-                frames = None
-                chunks = policy.sample(obs, mode, generator)
-            else:  # image tasks: each observation's camera frames too
-                frames = torch.as_tensor(envs.frames[running], device=device)
-                chunks = policy.sample(obs, mode, generator, frames=frames)
+            frames = frames_tensor(envs.frames, device, running)  # image tasks: each observation's camera frames
+            chunks = policy.sample(obs, mode, generator, frames=frames)
             if probe is not None:
                 for env, q in zip(running, probe.q(obs, chunks, frames).tolist()):
                     decisions[env].append((q, len(rewards[env])))
@@ -131,7 +128,7 @@ ACTING_RULE_MODE = "sde"
 """Rollouts act by SDE chunks of the method's acting rule (`Algorithm.act`), so it is evaluated so too."""
 
 
-def evaluate_acting_rule(task: Task, algo: Algorithm, normalizer: Normalizer, episodes: int, num_envs: int, seed: int,
+def evaluate_acting_rule(task: Task, algo: Method, normalizer: Normalizer, episodes: int, num_envs: int, seed: int,
                          device: torch.device | str = "cpu", envs: VecEnv | None = None,
                          video: VideoRequest | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
     """`evaluate` of the rollout acting rule: `algo.act` as training rollouts act (OGPO: the best of
@@ -153,7 +150,7 @@ def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers:
 
 
 def load_acting_policy(path, device: torch.device | str = "cpu",
-                       rule: bool = False) -> tuple[GenerativePolicy | Algorithm, Normalizer, dict]:
+                       rule: bool = False) -> tuple[Actor, Normalizer, dict]:
     """Rebuild the policy evaluation samples (the GCP of `train.eval_policy` after fine-tuning, or the method for
     those evaluated through it; the BC net after pretraining) from any checkpoint, with its normaliser and
     metadata; no extra flags needed. With `rule`, the whole method of a fine-tuning checkpoint, for

@@ -13,6 +13,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
@@ -24,7 +25,8 @@ from ogpo.config import RunConfig
 from ogpo.data.demoset import DemoSet
 from ogpo.encoders import augment_frames
 from ogpo.envs.frames import demo_frames
-from ogpo.envs.registry import get_task
+from ogpo.envs.registry import Task, get_task
+from ogpo.envs.vector import VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import task_policy
 from ogpo.policies.base import set_hidden_precision
@@ -36,6 +38,119 @@ from ogpo.utils import StopSignals, rng_state, seed_everything, set_rng_state, t
 
 STOPPED = "stopped"
 """The checkpoint a graceful stop writes; `meta.json` kind `bc-stopped`."""
+
+
+@dataclass
+class Progress:
+    """How far clip-BC is: what a graceful stop's checkpoint records (its `loop`) and a resume continues from."""
+
+    interval: int
+    """BC steps between evaluations (`pretrain.eval_every`, halved by each rollback)."""
+    summary: dict
+    """What `pretrain` returns: the accepted checkpoint's BC steps and success, whether it clipped, rollbacks."""
+    done: int = 0
+    """BC gradient steps that count (a rollback returns to the previous evaluation's)."""
+    since_eval: int = 0
+    running_loss: float = 0.0
+    """Summed BC loss since the last evaluation."""
+    previous_step: int = 0
+    """The step of the last evaluation below the clip threshold (or 0): where a rollback returns to."""
+
+
+class ClipBC:
+    """Clip-BC of `policy` on the demonstration batches: gradient steps, and on the evaluation cadence the clip
+    rule (stop at a weak start, roll back an overshoot); a stop signal checkpoints the whole state."""
+
+    def __init__(self, cfg: RunConfig, run: RunDir, task: Task, normalizer: Normalizer, demos: DemoSet,
+                 meta: dict, device: torch.device):
+        p = self.p = cfg.pretrain
+        self.cfg, self.run, self.task, self.normalizer, self.meta, self.device = cfg, run, task, normalizer, meta, device
+        obs_raw, chunks_raw = demos.action_chunks(cfg.policy.horizon)
+        self.obs = normalizer.obs(obs_raw, device)  # [N, O]
+        self.chunks = normalizer.actions_from_env(chunks_raw, device).reshape(len(self.obs), -1)  # [N, H*A]
+        self.frames = (None if task.frames is None else
+                       torch.as_tensor(demo_frames(demos, task.frames), device=device))  # [N, V, Hi, Wi, 3]
+        self.policy = task_policy(task, cfg.policy).to(device)
+        set_hidden_precision(self.policy, cfg.train.precision, device)
+        self.optimizer = torch.optim.AdamW(self.policy.parameters(), lr=p.lr)
+        self.clip = 0 < p.clip_threshold <= 1
+        self.progress = Progress(interval=p.eval_every, summary={
+            "policy_kind": cfg.policy.kind, "bc_steps": 0, "bc_success": None, "clipped": False,
+            "bc_overshoot": False, "bc_rollbacks": 0})
+        self.previous = (copy.deepcopy(self.policy.state_dict()), copy.deepcopy(self.optimizer.state_dict()))
+        """(policy state, optimiser state) at the last evaluation below the clip threshold, or the start."""
+
+    def restore(self, saved: dict, states: dict) -> None:
+        """Continue the stopped run whose checkpoint is (`saved` meta, `states`), on the same demonstrations."""
+        if (saved["demos"]["steps"] != self.meta["demos"]["steps"]
+                or saved["normalizer"] != json.loads(json.dumps(self.meta["normalizer"]))):
+            raise OGPOError(f"the demonstrations given to resume {self.run.path} are not the ones it was trained on "
+                            f"({self.meta['demos']['steps']} steps, the run had {saved['demos']['steps']}); pass its "
+                            f"own --demos ({saved['demos']['file'] or 'the file it was started with'})")
+        self.policy.load_state_dict(states["policy"])
+        self.optimizer.load_state_dict(states["optimizer"])
+        self.progress = Progress(**saved["loop"])
+        self.previous = (states["previous_policy"], states["previous_optimizer"])
+        set_rng_state(states["rng"], saved["rng"])
+
+    def save_stopped(self, signal_name: str) -> None:
+        """Checkpoint everything as `checkpoints/stopped`, then raise `Interrupted`."""
+        rng_tensors, rng_meta = rng_state()
+        groups = {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
+                  "previous_policy": self.previous[0], "previous_optimizer": self.previous[1], "rng": rng_tensors}
+        save_checkpoint(self.run.checkpoints, STOPPED, groups, {**self.meta, "kind": "bc-stopped",
+                                                                "loop": asdict(self.progress), "rng": rng_meta,
+                                                                "metric_rows": self.run.num_rows})
+        raise Interrupted(f"stopped by {signal_name} at BC step {self.progress.done}; checkpoint written: "
+                          f"{self.run.checkpoints / STOPPED}. Resume with `ogpo pretrain --resume {self.run.path}`")
+
+    def step(self) -> float:
+        """One BC gradient step on a random batch of demonstration chunks (image tasks: DrQ-shifted frames)."""
+        index = torch.randint(len(self.obs), (self.p.batch_size,), device=self.device)
+        loss = self.policy.bc_loss(self.obs[index], self.chunks[index], None if self.frames is None else
+                                   augment_frames(self.frames[index], self.cfg.policy.image_shift))
+        check_finite("BC loss", loss)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        progress = self.progress
+        progress.running_loss += loss.item()
+        progress.done, progress.since_eval = progress.done + 1, progress.since_eval + 1
+        return loss.item()
+
+    def evaluate_and_clip(self, eval_envs: VecEnv, bar: tqdm, loss: float) -> bool:
+        """Evaluate and log; then the clip rule: an overshoot past `clip_ceiling` rolls back to the previous
+        evaluation (at most `clip_rollbacks` times) and evaluates twice as often; otherwise the policy is the run's
+        `bc` checkpoint. Returns whether BC is done (success reached `clip_threshold`)."""
+        p, t, progress, summary = self.p, self.cfg.train, self.progress, self.progress.summary
+        self.policy.eval()
+        result = evaluate(self.task, self.policy, self.normalizer, p.eval_episodes, t.eval_envs, t.seed + 1,
+                          t.eval_mode, self.device, eval_envs)
+        self.policy.train()
+        success = result["eval/success_rate"]
+        self.run.log("pretrain", 0, {"bc_step": progress.done, "bc/loss": progress.running_loss / progress.since_eval,
+                                     **result}, step=progress.done)
+        progress.running_loss, progress.since_eval = 0.0, 0
+        bar.set_postfix(loss=f"{loss:.3f}", success=f"{success:.2f}")
+        if self.clip and success > p.clip_ceiling and summary["bc_rollbacks"] < p.clip_rollbacks:
+            # Overshot the weak start between two evaluations: resume from the last one below the threshold and
+            # look twice as often, so the checkpoint lands in [threshold, ceiling].
+            progress.done = progress.previous_step
+            self.policy.load_state_dict(self.previous[0])
+            self.optimizer.load_state_dict(self.previous[1])
+            progress.interval = max(1, progress.interval // 2)
+            summary["bc_rollbacks"] += 1
+            bar.n = progress.done
+            return False
+        summary.update(bc_steps=progress.done, bc_success=success)
+        save_checkpoint(self.run.checkpoints, "bc", {"policy": self.policy.state_dict()},
+                        {**self.meta, "bc_steps": progress.done, "bc_success": success})
+        if self.clip and success >= p.clip_threshold:
+            summary.update(clipped=True, bc_overshoot=success > p.clip_ceiling)
+            return True
+        progress.previous_step = progress.done
+        self.previous = (copy.deepcopy(self.policy.state_dict()), copy.deepcopy(self.optimizer.state_dict()))
+        return False
 
 
 def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progress: bool = True,
@@ -62,101 +177,34 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
         run = RunDir(run_path, cfg)
     normalizer = Normalizer.from_demos(demos, task.action_low, task.action_high, cfg.policy.obs_norm,
                                        cfg.policy.obs_clip)
-    obs_raw, chunks_raw = demos.action_chunks(cfg.policy.horizon)
-    obs = normalizer.obs(obs_raw, device)  # [N, O]
-    chunks = normalizer.actions_from_env(chunks_raw, device).reshape(len(obs), -1)  # [N, H*A]
-    frames = None if task.frames is None else torch.as_tensor(demo_frames(demos, task.frames), device=device)  # [N, V, Hi, Wi, 3]
-    policy = task_policy(task, cfg.policy).to(device)
-    set_hidden_precision(policy, t.precision, device)
-    optimizer = torch.optim.AdamW(policy.parameters(), lr=p.lr)
-    clip = 0 < p.clip_threshold <= 1
     meta = {"kind": "bc", "config": cfg.to_dict(), "normalizer": normalizer.to_dict(), "task": task_metadata(task),
             "demos": {"source": demos.source, "episodes": demos.num_episodes, "steps": len(demos.observations),
                       "file": demo_file, "filter": demo_filter},
             "acting_policy": "policy"}
-    summary = {"policy_kind": cfg.policy.kind, "bc_steps": 0, "bc_success": None, "clipped": False,
-               "bc_overshoot": False, "bc_rollbacks": 0}
-    running_loss, done, interval, since_eval = 0.0, 0, p.eval_every, 0
-    # (step, policy state, optimiser state) at the last evaluation below the clip threshold, or the start
-    previous = (0, copy.deepcopy(policy.state_dict()), copy.deepcopy(optimizer.state_dict()))
+    bc = ClipBC(cfg, run, task, normalizer, demos, meta, device)
     if stopped is not None:
-        saved, states = stopped
-        if saved["demos"]["steps"] != meta["demos"]["steps"] or saved["normalizer"] != json.loads(json.dumps(meta["normalizer"])):
-            raise OGPOError(f"the demonstrations given to resume {run_path} are not the ones it was trained on "
-                            f"({meta['demos']['steps']} steps, the run had {saved['demos']['steps']}); pass its own "
-                            f"--demos ({saved['demos']['file'] or 'the file it was started with'})")
-        policy.load_state_dict(states["policy"])
-        optimizer.load_state_dict(states["optimizer"])
-        loop = saved["loop"]
-        running_loss, done, interval, since_eval, summary = (loop[k] for k in ("running_loss", "done", "interval",
-                                                                                "since_eval", "summary"))
-        previous = (loop["previous_step"], states["previous_policy"], states["previous_optimizer"])
-        set_rng_state(states["rng"], saved["rng"])
-
-    def save_stopped(signal_name: str) -> None:
-        rng_tensors, rng_meta = rng_state()
-        groups = {"policy": policy.state_dict(), "optimizer": optimizer.state_dict(), "previous_policy": previous[1],
-                  "previous_optimizer": previous[2], "rng": rng_tensors}
-        loop = {"running_loss": running_loss, "done": done, "interval": interval, "since_eval": since_eval,
-                "summary": summary, "previous_step": previous[0]}
-        save_checkpoint(run.checkpoints, STOPPED, groups, {**meta, "kind": "bc-stopped", "loop": loop,
-                                                           "rng": rng_meta, "metric_rows": run.num_rows})
-        raise Interrupted(f"stopped by {signal_name} at BC step {done}; checkpoint written: "
-                          f"{run.checkpoints / STOPPED}. Resume with `ogpo pretrain --resume {run.path}`")
-
+        bc.restore(*stopped)
     eval_envs = make_eval_envs(task, p.eval_episodes, t.eval_envs, t.seed + 1, t.env_workers, t.env_fault_limit,
                                t.env_fault_window)
-    bar = tqdm(total=p.max_steps, initial=done, desc=f"BC {task.name}", disable=not progress, mininterval=2)
+    bar = tqdm(total=p.max_steps, initial=bc.progress.done, desc=f"BC {task.name}", disable=not progress, mininterval=2)
     try:
         with StopSignals() as stop:
-            while done < p.max_steps:
+            while bc.progress.done < p.max_steps:
                 if stop.requested:
-                    save_stopped(stop.requested)
-                index = torch.randint(len(obs), (p.batch_size,), device=device)
-                loss = policy.bc_loss(obs[index], chunks[index],
-                                      None if frames is None else augment_frames(frames[index], cfg.policy.image_shift))
-                check_finite("BC loss", loss)
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                optimizer.step()
-                running_loss += loss.item()
-                done, since_eval = done + 1, since_eval + 1
+                    bc.save_stopped(stop.requested)
+                loss = bc.step()
                 bar.update(1)
-                if since_eval < interval and done < p.max_steps:
+                if bc.progress.since_eval < bc.progress.interval and bc.progress.done < p.max_steps:
                     continue
-                policy.eval()
-                result = evaluate(task, policy, normalizer, p.eval_episodes, t.eval_envs, t.seed + 1, t.eval_mode,
-                                  device, eval_envs)
-                policy.train()
-                success = result["eval/success_rate"]
-                run.log("pretrain", 0, {"bc_step": done, "bc/loss": running_loss / since_eval, **result}, step=done)
-                running_loss, since_eval = 0.0, 0
-                bar.set_postfix(loss=f"{loss.item():.3f}", success=f"{success:.2f}")
-                if clip and success > p.clip_ceiling and summary["bc_rollbacks"] < p.clip_rollbacks:
-                    # Overshot the weak start between two evaluations: resume from the last one below the threshold
-                    # and look twice as often, so the checkpoint lands in [threshold, ceiling].
-                    done, policy_state, optimizer_state = previous
-                    policy.load_state_dict(policy_state)
-                    optimizer.load_state_dict(optimizer_state)
-                    interval = max(1, interval // 2)
-                    summary["bc_rollbacks"] += 1
-                    bar.n = done
-                    continue
-                summary.update(bc_steps=done, bc_success=success)
-                save_checkpoint(run.checkpoints, "bc", {"policy": policy.state_dict()},
-                                {**meta, "bc_steps": done, "bc_success": success})
-                if clip and success >= p.clip_threshold:
-                    summary.update(clipped=True, bc_overshoot=success > p.clip_ceiling)
+                if bc.evaluate_and_clip(eval_envs, bar, loss):
                     break
-                previous = (done, copy.deepcopy(policy.state_dict()), copy.deepcopy(optimizer.state_dict()))
     finally:
         bar.close()
         eval_envs.close()
         run.close()
     shutil.rmtree(run.checkpoints / STOPPED, ignore_errors=True)  # done: `latest` names the final `bc`
     plot_success(run.rows(), run.path / "bc_success_vs_steps.png", "bc_step", f"clip-BC on {task.name}")
-    summary["checkpoint"] = str(run.checkpoints / "bc")
-    return summary
+    return {**bc.progress.summary, "checkpoint": str(run.checkpoints / "bc")}
 
 
 __all__ = ["pretrain"]
