@@ -328,7 +328,10 @@ def add_report(sub, argv: list[str]) -> None:
 def cmd_analyze(args) -> dict:
     from ogpo.analysis import analyze
 
-    result = analyze(args.runs, Path(args.out), Path(args.bc) if args.bc else None,
+    runs = [*args.runs, *(args.runs_flag or [])]
+    if not runs:
+        raise OGPOError("ogpo analyze needs the fine-tuning runs to compare: `ogpo analyze RUN [RUN ...] --out DIR`")
+    result = analyze(runs, Path(args.out), Path(args.bc) if args.bc else None,
                      Path(args.states) if args.states else None, args.num_states, args.samples, args.embedding, args.seed)
     print(json.dumps({"out": args.out, "stages": [(s["run"], s["stage"]) for s in result["stages"]]}))
     return result
@@ -336,7 +339,9 @@ def cmd_analyze(args) -> dict:
 
 def add_analyze(sub, argv: list[str]) -> None:
     p = sub.add_parser("analyze", help="how fine-tuning moved the action distribution against the critic (paper section 6)")
-    p.add_argument("--runs", nargs="+", required=True, help="fine-tuning run directories of one task (the first run's critic is the reference)")
+    p.add_argument("runs", nargs="*", help="fine-tuning run directories of one task, as `ogpo report` takes them "
+                                           "(the first run's critic is the reference)")
+    p.add_argument("--runs", nargs="+", dest="runs_flag", metavar="RUN", help="the same, as a flag")
     p.add_argument("--out", required=True, help="folder for the figures, report.md and analysis.json")
     p.add_argument("--bc", help="the BC run they started from (default: recorded in the runs, or a sweep's <task>/bc)")
     p.add_argument("--states", help=".npy of raw observations [K, O] to analyse (default: the most disputed demo states)")

@@ -88,7 +88,7 @@ def test_ogpo_analyze_compares_runs_end_to_end(tmp_path):
     for algo in ("ogpo+", "qc"):
         ogpo.finetune(bc["run_dir"], tmp_path / algo, algo=algo, progress=False, overrides=small)
     out = tmp_path / "analysis"
-    assert main(["analyze", "--runs", str(tmp_path / "ogpo+"), str(tmp_path / "qc"), "--out", str(out),
+    assert main(["analyze", str(tmp_path / "ogpo+"), str(tmp_path / "qc"), "--out", str(out),
                  "--num-states", "2", "--samples", "64"]) == 0
     result = json.loads((out / "analysis.json").read_text())
     assert [(s["run"], s["stage"]) for s in result["stages"]] == [
