@@ -14,7 +14,6 @@ import argparse
 import json
 import os
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ def main() -> None:
     from ogpo.envs.registry import get_task
     from ogpo.envs.robosuite_control import CONTROLLER_ENV_VAR
     from ogpo.envs.vector import VecEnv
+    from ogpo.train.rundir import source_commit
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", nargs="*", default=["lift", "can", "square", "transport"])
@@ -68,8 +68,7 @@ def main() -> None:
                                                                 "ms_per_env_step": {c: 1e3 / v for c, v in medians.items()}}
             print(f"{name:<11}{num_envs:>5}{medians['robosuite']:>11.1f}{medians['fast']:>8.1f}{ratio:>7.2f}", flush=True)
     report = {"tasks": results, "steps_per_round": args.steps, "repeats": args.repeats, "machine": f"{os.cpu_count()} cores",
-              "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                       text=True).stdout.strip(),
+              "commit": source_commit(),
               "command": "python benchmarks/robosuite_control.py " + " ".join(
                   f"--{k.replace('_', '-')} {' '.join(v) if isinstance(v, list) else v}"
                   for k, v in vars(args).items() if k != "out" and v is not None)}

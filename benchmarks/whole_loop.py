@@ -226,6 +226,8 @@ def main() -> None:
         parser.error("--bc BC_RUN_DIR is required (build one with `ogpo sweep`, or `ogpo pretrain`)")
     import tomllib
 
+    from ogpo.train.rundir import source_commit
+
     grid = tomllib.loads(Path(args.grid).read_text())
     budget = int(grid["set"]["train.env_steps"])  # the full run the figures are for
     arms = dict(parse_arm(a) for a in args.arm) or {"baseline": dict(BASELINE), "new": {}}
@@ -277,8 +279,7 @@ def main() -> None:
         "budget_env_steps": budget, "grid": os.path.relpath(args.grid, ROOT), "task": args.task,
         "arms": {name: overrides for name, overrides in arms.items()},
         "results": results,
-        "commit": subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                 text=True).stdout.strip(),
+        "commit": source_commit(),
         "command": "python benchmarks/whole_loop.py " + " ".join(  # the measuring command
             os.path.relpath(a, ROOT) if a.startswith(str(ROOT)) else a for a in sys.argv[1:] if a != "--recompute"),
         "machine": f"{os.cpu_count()} cores",

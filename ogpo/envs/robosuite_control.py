@@ -103,8 +103,10 @@ class _Substep:
                     sites = (sim.model.site_name2id(controller.ref_name),
                              sim.model.site_name2id(f"{controller.naming_prefix}{controller.part_name}_center"))
                     self.parts.append((self._arm, controller, actuators, ctrl_range, qpos, qvel, sites))
-                else:
-                    self.parts.append((self._gripper, controller, actuators, ctrl_range, qpos, qvel, ()))
+                else:  # the gripper's action scaling, constant within an env step
+                    scale = np.stack([controller.actuator_min, controller.actuator_max], axis=-1)
+                    bias, weight = 0.5 * (scale[:, 1] + scale[:, 0]), 0.5 * (scale[:, 1] - scale[:, 0])
+                    self.parts.append((self._gripper, controller, actuators, ctrl_range, qpos, qvel, (bias, weight)))
 
     def __call__(self) -> None:
         for run, controller, actuators, (low, high), qpos, qvel, sites in self.parts:
@@ -160,15 +162,13 @@ class _Substep:
         c.new_update = True
         return c.torques
 
-    def _gripper(self, c, qpos_index: np.ndarray, qvel_index: np.ndarray) -> np.ndarray:
-        """`SimpleGripController.run_controller`."""
+    def _gripper(self, c, qpos_index: np.ndarray, qvel_index: np.ndarray, bias: np.ndarray,
+                 weight: np.ndarray) -> np.ndarray:
+        """`SimpleGripController.run_controller`, its action scaling (`bias`, `weight`) computed in `prepare`."""
         c.joint_pos = self.data.qpos[qpos_index]
         c.joint_vel = self.data.qvel[qvel_index]
         c.vels = np.array(c.goal_qvel)
         if c.use_action_scaling:
-            ctrl_range = np.stack([c.actuator_min, c.actuator_max], axis=-1)
-            bias = 0.5 * (ctrl_range[:, 1] + ctrl_range[:, 0])
-            weight = 0.5 * (ctrl_range[:, 1] - ctrl_range[:, 0])
             c.vels = bias + weight * c.vels
         c.new_update = True
         return c.vels
