@@ -287,12 +287,14 @@ def cmd_demo(args) -> dict:
 
     overrides = _overrides(args)
     summary = demo(overrides.pop("train.task", args.task), args.run_dir, preset=args.preset, overrides=overrides,
-                   final_episodes=args.final_episodes)
+                   final_episodes=args.final_episodes, final_rule=args.final_rule)
     print(json.dumps(summary, indent=2))
     return summary
 
 
 def add_demo(sub, argv: list[str]) -> None:
+    from ogpo.pipeline import DEMO_RULES
+
     p = sub.add_parser("demo", help="the whole pipeline on cube-single: demos, clip-BC, OGPO+, evaluation, plot")
     p.add_argument("--task", default="cube-single")
     p.add_argument("--run-dir")
@@ -300,6 +302,9 @@ def add_demo(sub, argv: list[str]) -> None:
     p.add_argument("--device")
     p.add_argument("--final-episodes", type=positive_int, default=50,
                    help="fresh episodes of the final evaluation of each rule (default 50)")
+    p.add_argument("--final-rule", choices=tuple(DEMO_RULES), default="acting",
+                   help="the rule the headline final_success is (default acting: how training rollouts act, best-of-N "
+                        "under the critic; online: the online actor's ODE); both are evaluated and printed")
     _config_parser(p, argv=argv)
     p.set_defaults(func=cmd_demo)
 

@@ -177,33 +177,50 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
     return {"run_dir": str(path), **train_online(cfg, path, init_checkpoint=policy, demos=demoset, progress=progress)}
 
 
-def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset: str = "cpu",
-         overrides: dict[str, Any] | None = None, final_episodes: int = 50, log=print) -> dict:
-    """The whole pipeline (`ogpo demo`): scripted demonstrations -> clip-BC -> OGPO+ fine-tuning -> a final
-    evaluation on fresh episodes of the online actor and of the acting rule -> plot. bf16 hidden layers where the
-    CPU has them natively (docs/benchmarks.md).
+DEMO_SETTINGS = {"train.precision": "fp32"}
+"""What `ogpo demo` pins on top of the preset: fp32, because `train.precision auto` picks bf16 on CPUs with native
+bf16 and fp32 elsewhere, and the demo's figure should not depend on which machine runs it."""
 
-    Arguments: `task` a task with a scripted expert; `run_dir` the folder for its `bc` and `ogpo+` runs (default
-    `runs/demo-<time>`); `preset` "cpu" or "paper"; `overrides` {"section.field": value}; `final_episodes`
-    episodes of each final evaluation; `log` receives one line per stage (default print).
+DEMO_RULES = {"acting": "acting rule", "online": "online actor"}
+"""The two ways a fine-tuned OGPO+ policy acts, which `ogpo demo` evaluates on the same fresh episodes: the acting
+rule is how training rollouts act (the best of `actor.act_best_of_n` EMA-actor SDE chunks under the target critic,
+`ogpo eval --mode acting`, `load_policy(how="acting")`), the online actor its ODE (`ogpo eval`, the `eval/*`
+metrics)."""
+
+
+def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset: str = "cpu",
+         overrides: dict[str, Any] | None = None, final_episodes: int = 50, final_rule: str = "acting",
+         log=print) -> dict:
+    """The whole pipeline (`ogpo demo`): scripted demonstrations -> clip-BC -> OGPO+ fine-tuning -> a slim export
+    (`policy/`) -> a final evaluation on the same fresh episodes of both rules (`DEMO_RULES`), `final_rule` last.
+    fp32 is pinned (`DEMO_SETTINGS`).
+
+    Arguments: `task` a task with a scripted expert; `run_dir` the folder for its `bc`, `ogpo+` and `policy`
+    (default `runs/demo-<time>`); `preset` "cpu" or "paper"; `overrides` {"section.field": value};
+    `final_episodes` episodes of each final evaluation; `final_rule` "acting" or "online", the rule the headline
+    `final_success` is; `log` receives one line per stage and the closing summary line (default print).
 
     Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success`, `finetune_start_success`,
-    `final_success` (the online actor), `final_success_acting` (the acting rule), `final_episodes`,
-    `env_steps`, `wall_time_s`, `run_dir` and `plot` (the success-curve PNG).
+    `final_rule`, `final_success` (that rule's), `final_success_online`, `final_success_acting`,
+    `final_episodes`, `env_steps`, `wall_time_s`, `run_dir`, `policy` (the export) and `plot` (the PNG of both
+    rules' success against env steps).
 
     Example:
 
         summary = ogpo.demo("toy-pointmaze", run_dir="runs/demo", log=lambda line: None)
-        print(summary["bc_success"], "->", summary["final_success"])
+        print(summary["bc_success"], "->", summary["final_success"], summary["final_rule"])
     """
+    from ogpo.deploy import export_policy
     from ogpo.envs.registry import get_task, task_from_metadata
     from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
     from ogpo.train.online import finetune as train_online
     from ogpo.train.pretrain import pretrain as train_bc
 
+    if final_rule not in DEMO_RULES:
+        raise OGPOError(f"final_rule {final_rule!r}: choose one of {', '.join(DEMO_RULES)}")
     start = time.time()
     root = _run_dir(run_dir, "demo")
-    cfg = build_config(preset, task=task, algo="ogpo+", overrides={"train.precision": "auto", **(overrides or {})})
+    cfg = build_config(preset, task=task, algo="ogpo+", overrides={**DEMO_SETTINGS, **(overrides or {})})
     log(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
     (root / "bc").mkdir(parents=True, exist_ok=True)
     demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc")
@@ -213,20 +230,29 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
     log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
-    log(f"[4/4] final evaluation ({final_episodes} fresh episodes, of the online actor and of the acting rule)")
-    policy, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device)
-    env_task = task_from_metadata(meta["task"])
-    final = evaluate(env_task, policy, normalizer, final_episodes, cfg.train.eval_envs,
-                     cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.eval_mode, cfg.train.device)
-    rule, _, _ = load_acting_policy(root / "ogpo+", cfg.train.device, rule=True)
-    acting = evaluate_acting_rule(env_task, rule, normalizer, final_episodes, cfg.train.eval_envs,
-                                  cfg.train.seed + FINAL_EVAL_SEED_OFFSET, cfg.train.device)
+    policy_dir = export_policy(root / "ogpo+", root / "policy")
+    log(f"[4/4] final evaluation of the export {policy_dir} ({final_episodes} fresh episodes, the same for both rules)")
+    seed = cfg.train.seed + FINAL_EVAL_SEED_OFFSET
+    finals = {}
+    for rule in sorted(DEMO_RULES, key=lambda r: r == final_rule):  # the headline rule last
+        actor, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device, rule=rule == "acting")
+        env_task = task_from_metadata(meta["task"])
+        result = (evaluate_acting_rule(env_task, actor, normalizer, final_episodes, cfg.train.eval_envs, seed,
+                                       cfg.train.device) if rule == "acting" else
+                  evaluate(env_task, actor, normalizer, final_episodes, cfg.train.eval_envs, seed,
+                           cfg.train.eval_mode, cfg.train.device))
+        finals[rule] = result["eval/success_rate"]
+    wall = time.time() - start
+    other = next(rule for rule in DEMO_RULES if rule != final_rule)
+    log(f"{env_task.name}: BC {bc['bc_success']:.2f} -> {finals[final_rule]:.2f} success of the {DEMO_RULES[final_rule]} "
+        f"on {final_episodes} fresh episodes (the {DEMO_RULES[other]}: {finals[other]:.2f}), "
+        f"{ft['env_steps']} env steps, {int(wall // 60)} min {int(wall % 60)} s")
     return {"task": env_task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
-            "final_success": final["eval/success_rate"], "final_success_acting": acting["eval/success_rate"],
-            "final_episodes": final["eval/episodes"],
-            "env_steps": ft["env_steps"], "wall_time_s": round(time.time() - start, 1), "run_dir": str(root),
-            "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
+            "final_rule": final_rule, "final_success": finals[final_rule], "final_success_online": finals["online"],
+            "final_success_acting": finals["acting"], "final_episodes": final_episodes,
+            "env_steps": ft["env_steps"], "wall_time_s": round(wall, 1), "run_dir": str(root),
+            "policy": str(policy_dir), "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
 
 
-__all__ = ["DEMO_SEED_OFFSET", "FINAL_EVAL_SEED_OFFSET", "demo", "finetune", "finetune_config", "generate_demos",
-           "load_or_generate_demos", "pretrain"]
+__all__ = ["DEMO_RULES", "DEMO_SEED_OFFSET", "DEMO_SETTINGS", "FINAL_EVAL_SEED_OFFSET", "demo", "finetune",
+           "finetune_config", "generate_demos", "load_or_generate_demos", "pretrain"]

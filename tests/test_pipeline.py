@@ -10,6 +10,7 @@ from ogpo import OGPOError
 from ogpo.algos import NonFiniteLossError
 from ogpo.cli import main
 from ogpo.config import build_config
+from ogpo.deploy import load_policy
 from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_reward
 from ogpo.train.checkpoint import load_checkpoint
@@ -225,9 +226,15 @@ def test_cube_single_through_every_cli_command(tmp_path, capsys):
     assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0
     assert main(["demo", "--run-dir", str(tmp_path / "demo"), "--final-episodes", "2", "--pretrain.num_demos", "3",
                  *small, *finetune_args]) == 0
-    summary = json.loads(capsys.readouterr().out.split("[4/4]")[1].split("\n", 1)[1])
-    assert {"bc_success", "final_success", "final_success_acting", "env_steps", "wall_time_s"} <= set(summary)
+    printed = capsys.readouterr().out
+    closing, summary = printed[printed.index("[4/4]"):].split("\n", 2)[1:]
+    summary = json.loads(summary)
+    assert {"bc_success", "final_success_online", "final_success_acting", "env_steps", "wall_time_s"} <= set(summary)
+    # the headline is the acting rule's figure, and the closing line names it and gives the other rule's
+    assert summary["final_rule"] == "acting" and summary["final_success"] == summary["final_success_acting"]
+    assert "acting rule" in closing and f"the online actor: {summary['final_success_online']:.2f}" in closing
     assert (tmp_path / "demo" / "ogpo+" / "success_vs_env_steps.png").exists()
+    assert load_policy(summary["policy"]).act(np.zeros(get_task("cube-single").obs_dim)).ndim == 2  # the export
 
 
 def test_bad_inputs_get_clear_messages(tmp_path, capsys):
