@@ -114,6 +114,10 @@ class Run:
     """(E,) success rate of each evaluation."""
     provenance: dict
     """What produced the run (`run_provenance`)."""
+    wall_s: float
+    """Seconds the run's own processes had run at its last metrics row (`time_s`; resumes add on)."""
+    stepped: int
+    """Env steps at its last metrics row."""
 
 
 def config_value(config: dict, key: str, where: Path):
@@ -206,9 +210,9 @@ def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | No
     `metric` is the evaluation read: eval (the main one) or eval_acting (the rollout acting rule)."""
     key = f"{metric}/success_rate"
     with (path / "metrics.jsonl").open() as f:
-        evals = [row for row in map(json.loads, filter(str.strip, f))
-                 if row.get("phase") == "online" and key in row
-                 and (max_env_steps is None or row["env_steps"] <= max_env_steps)]
+        online = [row for row in map(json.loads, filter(str.strip, f)) if row.get("phase") == "online"
+                  and (max_env_steps is None or row["env_steps"] <= max_env_steps)]
+    evals = [row for row in online if key in row]
     if not evals:
         return None
     evals.sort(key=lambda row: row["env_steps"])
@@ -223,7 +227,8 @@ def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | No
                eval_every=train["eval_every"], eval_episodes=train["eval_episodes"],
                steps=np.array([row["env_steps"] for row in evals], dtype=float),
                success=np.array([row[key] for row in evals], dtype=float),
-               provenance=run_provenance(path, config, sweep))
+               provenance=run_provenance(path, config, sweep),
+               wall_s=float(online[-1].get("time_s", 0.0)), stepped=int(online[-1]["env_steps"]))
 
 
 def find_runs(paths: list[Path | str], label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
@@ -282,6 +287,7 @@ def summarize(runs: list[Run], root: Path | None = None) -> dict:
         "steps_to": {str(t): {"env_steps": steps_to_threshold(grid, mean, t),
                               "seeds_reached": int((curves >= t - TOLERANCE).any(axis=1).sum())} for t in THRESHOLDS},
         "dip": {"value": dip_value, "env_steps": dip_step},
+        "wall": [{"seed": r.seed, "seconds": round(r.wall_s, 1), "env_steps": r.stepped} for r in runs],
         "curve": {"env_steps": grid.astype(int).tolist(), "mean": mean.tolist(),
                   "ci_low": None if half is None else (mean - half).tolist(),
                   "ci_high": None if half is None else (mean + half).tolist()},
@@ -367,6 +373,15 @@ def env_steps_cell(s: dict) -> str:
     return f"{s['evaluated_to']:,} of {budget}" if short else budget
 
 
+def wall_cell(wall: dict) -> str:
+    """`seed 0: 1 h 33 min for 50,000 env steps (8.9 env steps/s)`."""
+    minutes = round(wall["seconds"] / 60)
+    took = (f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min" if minutes
+            else f"{wall['seconds']:.0f} s")
+    rate = wall["env_steps"] / wall["seconds"] if wall["seconds"] > 0 else float("nan")
+    return f"seed {wall['seed']}: {took} for {wall['env_steps']:,} env steps ({rate:.1f} env steps/s)"
+
+
 def markdown(report: dict) -> str:
     """report.md: one table per task with its plot."""
     header = ["label", "seeds", "start", "final ± 95% CI", f"final IQM [95% CI] ({MIN_IQM_SEEDS}+ seeds)",
@@ -389,6 +404,12 @@ def markdown(report: dict) -> str:
                     lines.append(f"| {label} | {np.mean([r['bias'] for r in runs]):.2f} | "
                                  f"{np.mean([r['corr'] for r in runs]):.2f} |")
             lines.append("")
+    lines += ["Wall time per run (its processes' own clock at its last metrics row, resumes included; the machine's "
+              "load is the sweep's):", ""]
+    for task, entry in report["tasks"].items():
+        for label, s in entry["labels"].items():
+            lines.append(f"- {task} {label}: " + "; ".join(wall_cell(w) for w in s["wall"]))
+    lines.append("")
     lines.append("Success rates over seeds, each run interpolated onto a common grid up to the last env step every "
                  "seed reached. start: mean at step 0 (the BC policy); final: each seed's last evaluation; steps to "
                  "X%: first grid step where the mean curve reaches X% (seeds reaching it on their own); dip: start "

@@ -23,6 +23,7 @@ from ogpo.report import (
     steps_to_threshold,
     summarize,
     t_interval,
+    wall_cell,
 )
 
 T_975 = {1: 12.706204736174707, 2: 4.302652729911275, 4: 2.7764451051977987}  # Student-t 97.5% quantiles by df
@@ -163,6 +164,18 @@ def test_cli_writes_plot_markdown_and_json(tmp_path, capsys):
     assert f"{final['mean']:.2f} ± {final['ci']:.2f}" in row and "| 8,000 | 64 |" in row
     dppo_row = next(line for line in text.splitlines() if line.startswith("| dppo |"))
     assert "| 1 | 0.40 | 0.90 | — |" in dppo_row
+
+
+def test_report_gives_each_runs_wall_time(tmp_path):
+    write_run(tmp_path / "runs" / "a", SEED_A, seed=0)
+    write_run(tmp_path / "runs" / "b", SEED_B, seed=1)
+    report, text = ogpo.report.build_report([tmp_path / "runs"], tmp_path / "out")
+    # the last metrics row's time_s and env steps (write_run: the i-th evaluation at time_s i + 1)
+    assert report["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]["wall"] == [
+        {"seed": 0, "seconds": 5.0, "env_steps": 8003}, {"seed": 1, "seconds": 5.0, "env_steps": 8000}]
+    assert "- toy-pointmaze ogpo+: seed 0: 5 s for 8,003 env steps (1600.6 env steps/s); seed 1: 5 s" in text
+    assert (wall_cell({"seed": 2, "seconds": 5580.0, "env_steps": 50_000})
+            == "seed 2: 1 h 33 min for 50,000 env steps (9.0 env steps/s)")
 
 
 def test_no_runs_is_a_clear_error(tmp_path, capsys):
