@@ -62,8 +62,17 @@ Learner cost per env step
 earlier and the authors' recipe; fp32 and bf16; eager and compiled) in interleaved rounds, and combines them
 into the learner's cost per env step at the preset's UTD, envs and chunk length.
 
+Baselines' learner cost
+-----------------------
+`--sections learner-cost --task lift` does the same for OGPO+ and the compared off-policy baselines (QC, DSRL,
+EXPO; `--methods` picks others), each at its own cpu-preset settings for that task, eager and with
+`train.compile inductor`, every (method, compile) arm timed once per round in turn, and prints each method's cost
+per env step against OGPO+'s at the same compile setting, with the GEMM GFLOP per env step torch counts for one
+eager update and acting call of each. `--json PATH` writes it (`docs/results/speed/learner-cost-lift.json`).
+
 Usage: python benchmarks/update_throughput.py [--presets cpu,paper] [--sections core,methods,compile,step]
        [--methods ogpo+,qc,...] [--repeats N] [--device cpu|cuda] [--threads T] [--verify-flops]
+       [--task lift] [--json PATH]
 """
 
 from __future__ import annotations
@@ -232,14 +241,15 @@ class MatmulReference:
 # ----------------------------------------------------------------------------------------------- set-up
 
 
-def fill_replay(device: torch.device, algo=None, rows: int = 8, steps: int = 600, seed: int = 0) -> ReplayBuffer:
+def fill_replay(device: torch.device, algo=None, rows: int = 8, steps: int = 600, seed: int = 0,
+                obs_dim: int = OBS_DIM, act_dim: int = ACT_DIM) -> ReplayBuffer:
     """Random transitions in rows parallel env streams; episodes end w.p. 1/50 per step, half of them successful.
     With `algo`, the buffer is the one its online loop would use (`make_replay`, e.g. Cal-QL's)."""
     gen = torch.Generator().manual_seed(seed)
     if algo is not None and hasattr(algo, "make_replay"):
-        replay = algo.make_replay(rows, rows * steps, OBS_DIM, ACT_DIM)
+        replay = algo.make_replay(rows, rows * steps, obs_dim, act_dim)
     else:
-        replay = ReplayBuffer(rows, rows * steps, OBS_DIM, ACT_DIM, device)
+        replay = ReplayBuffer(rows, rows * steps, obs_dim, act_dim, device)
     ids = torch.arange(rows, device=device)
 
     def rand(*shape: int) -> torch.Tensor:
@@ -248,12 +258,28 @@ def fill_replay(device: torch.device, algo=None, rows: int = 8, steps: int = 600
     for _ in range(steps):
         terminated = rand(rows) < 1 / 50
         success = terminated & (rand(rows) < 0.5)
-        replay.add(ids, torch.randn(rows, OBS_DIM, generator=gen).to(device), rand(rows, ACT_DIM) * 2 - 1,
+        replay.add(ids, torch.randn(rows, obs_dim, generator=gen).to(device), rand(rows, act_dim) * 2 - 1,
                    -torch.ones(rows, device=device), terminated, torch.zeros_like(terminated),
-                   torch.randn(rows, OBS_DIM, generator=gen).to(device), success)
+                   torch.randn(rows, obs_dim, generator=gen).to(device), success)
     if replay.num_successful == 0:
         raise RuntimeError("random fill produced no successful episode; change the seed")
+    if getattr(algo, "noise_space", False):
+        fill_noise_chunks(algo, replay, gen)
     return replay
+
+
+def fill_noise_chunks(algo, replay: ReplayBuffer, gen: torch.Generator) -> None:
+    """DSRL's noise variant learns from its own buffer of executed chunks (`DSRL.observe`), not from replay: fill
+    it with the replay's transitions as noise-space chunks (a random noise in the box for each)."""
+    n = min(len(algo.chunks["obs"]), int(replay.count.sum()))  # as many chunks as replay holds steps
+    batch = replay.sample(n, algo.policy.horizon, algo.cfg.critic.discount)
+    scale = algo.cfg.dsrl.noise_action_scale
+    noise = (torch.rand(n, algo.policy.chunk_dim, generator=gen) * 2 - 1).to(batch.obs.device) * scale
+    new = {"obs": batch.obs, "noise": noise, "reward": batch.reward_sum, "bootstrap": batch.bootstrap,
+           "next_obs": batch.next_obs}
+    for key, value in new.items():
+        algo.chunks[key][:n] = value
+    algo.num_chunks = n
 
 
 # ----------------------------------------------------------------------------------------------- breakdowns
@@ -435,12 +461,20 @@ def run_preset(preset: str, args: argparse.Namespace, device: torch.device) -> d
     return summary
 
 
-def build(preset: str, algo: str, device: torch.device, compile_mode: str = "none", overrides: dict | None = None):
+def build(preset: str, algo: str, device: torch.device, compile_mode: str = "none", overrides: dict | None = None,
+          task: str = TASK):
+    """`algo` at `preset` for `task` (its dims and its defaults for the method) on a random replay of that task."""
     torch.manual_seed(0)
-    cfg = build_config(preset, task=TASK, algo=algo, overrides={"train.device": device.type, "train.compile": compile_mode,
+    cfg = build_config(preset, task=task, algo=algo, overrides={"train.device": device.type, "train.compile": compile_mode,
                                                                  **(overrides or {})})
-    built = make_algorithm(make_policy(OBS_DIM, ACT_DIM, cfg.policy), cfg, device=str(device))
-    return built, fill_replay(device, built)
+    if task == TASK:
+        obs_dim, act_dim = OBS_DIM, ACT_DIM
+    else:
+        from ogpo.envs.registry import get_task
+
+        obs_dim, act_dim = get_task(task).obs_dim, get_task(task).act_dim
+    built = make_algorithm(make_policy(obs_dim, act_dim, cfg.policy), cfg, device=str(device))
+    return built, fill_replay(device, built, obs_dim=obs_dim, act_dim=act_dim)
 
 
 def update_medians(algo, replay: ReplayBuffer, device: torch.device, repeats: int, warmup: int) -> dict[str, float]:
@@ -506,6 +540,36 @@ STEP_VARIANTS: dict[str, dict] = {
 }
 
 
+def interleaved_medians(built: dict, device: torch.device, repeats: int, warmup: int) -> dict[str, dict[str, float]]:
+    """Median ms of `update_critic`, `update_actor` and one `act` on train.num_envs replay states, per arm of
+    `built` ({label: (algo, replay)}). Every round times each arm once, in turn, so a change of load on a shared
+    machine reaches all arms alike and their ratios stay comparable; the `warmup` rounds (compilation) are untimed."""
+    times = {label: {"critic": [], "actor": [], "act": []} for label in built}
+    for i in range(warmup + repeats):
+        for label, (algo, replay) in built.items():
+            obs = replay.sample_obs(algo.cfg.train.num_envs)
+            round_s = {"critic": time_once(lambda: algo.update_critic(replay), device),
+                       "actor": time_once(lambda: algo.update_actor(replay), device),
+                       "act": time_once(lambda: algo.act(obs, "sde"), device)}
+            if i >= warmup:
+                for key, seconds in round_s.items():
+                    times[label][key].append(seconds)
+    return {label: {key: statistics.median(v) * 1e3 for key, v in parts.items()} for label, parts in times.items()}
+
+
+def per_env_step(algo, critic: float, actor: float, act: float) -> float:
+    """One env step's share of the learner: train.utd critic updates, utd / actor_update_every actor updates, and
+    1 / (num_envs * H) of an acting call (one call on every env's observation serves a chunk of each)."""
+    t = algo.cfg.train
+    return t.utd * (critic + actor / t.actor_update_every) + act / (t.num_envs * algo.policy.horizon)
+
+
+def step_cost(algo, ms: dict[str, float]) -> dict[str, float]:
+    """The medians of `interleaved_medians` for one arm, and its ms per env step."""
+    return {"critic_ms": round(ms["critic"], 3), "actor_ms": round(ms["actor"], 3), "act_ms": round(ms["act"], 3),
+            "ms_per_env_step": round(per_env_step(algo, ms["critic"], ms["actor"], ms["act"]), 3)}
+
+
 def run_env_step(preset: str, device: torch.device, repeats: int, warmup: int) -> list[dict]:
     """Learner cost per env step of OGPO+ at `preset`: train.utd critic and actor updates plus acting, where one
     `act` call on train.num_envs observations serves num_envs * H env steps, for each of STEP_VARIANTS.
@@ -515,29 +579,62 @@ def run_env_step(preset: str, device: torch.device, repeats: int, warmup: int) -
     print(f"\n=== learner cost per env step, preset {preset}, ogpo+: medians over {repeats} interleaved rounds after "
           f"{max(warmup, 3)} ===")
     built = {label: build(preset, "ogpo+", device, overrides=overrides) for label, overrides in STEP_VARIANTS.items()}
-    times = {label: {"critic": [], "actor": [], "act": []} for label in built}
-    for i in range(max(warmup, 3) + repeats):
-        for label, (algo, replay) in built.items():
-            obs = replay.sample_obs(algo.cfg.train.num_envs)
-            round_s = {"critic": time_once(lambda: algo.update_critic(replay), device),
-                       "actor": time_once(lambda: algo.update_actor(replay), device),
-                       "act": time_once(lambda: algo.act(obs, "sde"), device)}
-            if i >= max(warmup, 3):
-                for key, seconds in round_s.items():
-                    times[label][key].append(seconds)
-    rows = []
-    for label, (algo, _) in built.items():
-        ms = {key: statistics.median(v) * 1e3 for key, v in times[label].items()}
-        t, horizon = algo.cfg.train, algo.policy.horizon
-        per_step = t.utd * (ms["critic"] + ms["actor"] / t.actor_update_every) + ms["act"] / (t.num_envs * horizon)
-        rows.append({"variant": label, "critic_ms": round(ms["critic"], 3), "actor_ms": round(ms["actor"], 3),
-                     "act_ms": round(ms["act"], 3), "ms_per_env_step": round(per_step, 3)})
+    medians = interleaved_medians(built, device, repeats, max(warmup, 3))
+    rows = [{"variant": label, **step_cost(algo, medians[label])} for label, (algo, _) in built.items()]
     base = rows[0]["ms_per_env_step"]
     print(f"  {'variant':<34}{'critic ms':>11}{'actor ms':>10}{'act ms':>9}{'ms / env step':>15}{'vs legacy':>11}")
     for r in rows:
         print(f"  {r['variant']:<34}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['act_ms']:>9.2f}"
               f"{r['ms_per_env_step']:>15.2f}{base / r['ms_per_env_step']:>10.2f}x")
     return rows
+
+
+def gflop_per_env_step(algo, replay: ReplayBuffer) -> float:
+    """GEMM GFLOP of one env step's learner work (`per_env_step`), as torch counts them in one eager call each."""
+    obs = replay.sample_obs(algo.cfg.train.num_envs)
+    flops = [counted_flops(fn) for fn in (lambda: algo.update_critic(replay), lambda: algo.update_actor(replay),
+                                          lambda: algo.act(obs, "sde"))]
+    return round(per_env_step(algo, *flops) / 1e9, 4)
+
+
+LEARNER_COST_METHODS = ("ogpo+", "qc", "dsrl", "expo")
+"""OGPO+ and the baselines it is compared against (the claim-1 grid's methods)."""
+
+
+def run_learner_cost(preset: str, task: str, names: list[str], device: torch.device, repeats: int,
+                     warmup: int) -> dict:
+    """Learner cost per env step of each method in `names` at `preset` on `task`, eager and compiled (inductor),
+    all (method, compile) arms interleaved round by round, with each one's ratio to OGPO+'s at the same compile
+    setting, at the preset's `train.precision` (the cpu preset: fp32)."""
+    modes, load_start = ("none", "inductor"), load_average()
+    print(f"\n=== baselines' learner cost per env step, preset {preset}, task {task}, {torch.get_num_threads()} "
+          f"thread(s): medians over {repeats} interleaved rounds after {max(warmup, 3)} (compilation); load average "
+          f"{load_start} ===")
+    built = {(name, mode): build(preset, name, device, mode, task=task) for name in names for mode in modes}
+    medians = interleaved_medians(built, device, repeats, max(warmup, 3))
+    rows = {key: step_cost(algo, medians[key]) for key, (algo, _) in built.items()}
+    methods: dict[str, dict] = {}
+    for name in names:
+        algo, replay = built[(name, "none")]
+        t = algo.cfg.train
+        methods[name] = {"utd": t.utd, "actor_update_every": t.actor_update_every,
+                         "precision": t.precision, "gflop_per_env_step": gflop_per_env_step(algo, replay)}
+        for mode in modes:
+            methods[name][mode] = {**rows[(name, mode)], "vs_ogpo+": round(
+                rows[(name, mode)]["ms_per_env_step"] / rows[("ogpo+", mode)]["ms_per_env_step"], 3)}
+        methods[name]["ms_per_env_step"] = methods[name]["inductor"]["ms_per_env_step"]  # the cpu preset's setting
+        methods[name]["vs_ogpo+"] = methods[name]["inductor"]["vs_ogpo+"]
+    print(f"  {'method':<8}{'compile':<10}{'critic ms':>11}{'actor ms':>10}{'act ms':>9}{'utd':>6}{'ms / env step':>15}"
+          f"{'vs ogpo+':>10}{'GFLOP / env step':>18}")
+    for name, m in methods.items():
+        for mode in modes:
+            r = m[mode]
+            print(f"  {name:<8}{mode:<10}{r['critic_ms']:>11.2f}{r['actor_ms']:>10.2f}{r['act_ms']:>9.2f}{m['utd']:>6g}"
+                  f"{r['ms_per_env_step']:>15.2f}{r['vs_ogpo+']:>9.2f}x{m['gflop_per_env_step']:>18.3f}")
+    return {"preset": preset, "task": task, "precision": ", ".join(sorted({m["precision"] for m in methods.values()})),
+            "ms_per_env_step_compile": "inductor",
+            "threads": torch.get_num_threads(), "repeats": repeats, "load_average_start": load_start,
+            "load_average_end": load_average(), "methods": methods}
 
 
 def main() -> None:
@@ -550,8 +647,14 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0 keeps torch's default)")
     parser.add_argument("--sections", default="core,methods,compile,step",
                         help="core: OGPO+ breakdown vs matmul speed; methods: every method; compile: eager vs compiled; "
-                             "step: learner cost per env step, legacy vs authors' recipe, fp32 vs bf16")
-    parser.add_argument("--methods", default="all", help="comma-separated methods for --sections methods (default all)")
+                             "step: learner cost per env step, legacy vs authors' recipe, fp32 vs bf16; learner-cost: "
+                             "OGPO+ and the baselines per env step on --task, eager and compiled, interleaved")
+    parser.add_argument("--methods", default="all",
+                        help="comma-separated methods for --sections methods (default all) and learner-cost (default "
+                             f"{','.join(LEARNER_COST_METHODS)})")
+    parser.add_argument("--task", default=TASK, help=f"task of --sections learner-cost (default {TASK})")
+    parser.add_argument("--json", default="", help="write --sections learner-cost's figures to this JSON file")
+    parser.add_argument("--note", default="", help="what else ran on the machine, kept in the --json file")
     parser.add_argument("--verify-flops", action="store_true",
                         help="also count GEMM FLOPs of one update with torch's FlopCounterMode")
     parser.add_argument("--peak-tflops", type=float, default=0.0,
@@ -586,6 +689,11 @@ def main() -> None:
             summary["compile"] = run_compile(preset, modes, device, repeats, max(warmup, 3))
         if "step" in sections:
             summary["env_step"] = run_env_step(preset, device, repeats, warmup)
+        if "learner-cost" in sections:
+            names = list(LEARNER_COST_METHODS) if args.methods == "all" else methods
+            summary["learner_cost"] = run_learner_cost(preset, args.task, names, device, repeats, warmup)
+            if args.json:
+                write_learner_cost(args.json, {**summary["learner_cost"], "note": args.note})
         summaries.append(summary)
     if args.peak_tflops > 0:
         for s in summaries:
@@ -597,6 +705,20 @@ def main() -> None:
     print()
     for s in summaries:
         print(json.dumps(s, sort_keys=True))
+
+
+def write_learner_cost(path: str, figures: dict) -> None:
+    """The learner-cost figures as `--json` asks, with the commit and the command that measured them."""
+    import sys
+    from pathlib import Path
+
+    from ogpo.train.rundir import source_commit
+
+    command = "python benchmarks/update_throughput.py " + " ".join(sys.argv[1:])
+    out = {**figures, "commit": source_commit(), "command": command}
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(out, indent=2) + "\n")
+    print(f"  wrote {path}")
 
 
 if __name__ == "__main__":

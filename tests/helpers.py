@@ -31,6 +31,19 @@ def filled_replay(num_steps: int = 40, seed: int = 0, capacity: int = 128, rando
     return replay
 
 
+def fill_noise_chunks(algo, n: int = 32, seed: int = 100) -> None:
+    """`n` random executed chunks of toy-bimodal (obs 1) in DSRL's noise-space buffer, which its noise variant learns
+    from instead of the replay buffer (`DSRL.observe` fills it in the online loop)."""
+    gen = torch.Generator().manual_seed(seed)
+    dim = algo.policy.chunk_dim
+    chunks = {"obs": torch.randn(n, 1, generator=gen), "noise": torch.rand(n, dim, generator=gen) * 3 - 1.5,
+              "reward": torch.rand(n, generator=gen), "bootstrap": (torch.rand(n, generator=gen) > 0.3) * 0.9,
+              "next_obs": torch.randn(n, 1, generator=gen)}
+    for k, v in chunks.items():
+        algo.chunks[k][:n] = v
+    algo.num_chunks = n
+
+
 def snapshot(module: nn.Module) -> list[torch.Tensor]:
     return [p.detach().clone() for p in module.parameters()]
 

@@ -19,7 +19,7 @@ from ogpo.policies import make_policy
 from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
-from helpers import assert_groups_equal, filled_replay, same
+from helpers import assert_groups_equal, filled_replay, fill_noise_chunks, same
 
 BASELINES = ("qc", "dsrl", "expo")
 TINY = {"policy.hidden_dim": 32, "policy.num_layers": 2, "policy.time_embed_dim": 8, "policy.denoising_steps": 4,
@@ -37,14 +37,7 @@ def tiny_algo(name: str, seed: int = 0, kind: str = "flow", **overrides):
     cfg = build_config("cpu", task="toy-bimodal", algo=name, overrides={**TINY, "policy.kind": kind, **overrides})
     algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg)
     if name == "dsrl" and algo.noise_space:
-        gen = torch.Generator().manual_seed(100)
-        n, dim = 32, algo.policy.chunk_dim
-        chunks = {"obs": torch.randn(n, 1, generator=gen), "noise": torch.rand(n, dim, generator=gen) * 3 - 1.5,
-                  "reward": torch.rand(n, generator=gen), "bootstrap": (torch.rand(n, generator=gen) > 0.3) * 0.9,
-                  "next_obs": torch.randn(n, 1, generator=gen)}
-        for k, v in chunks.items():
-            algo.chunks[k][:n] = v
-        algo.num_chunks = n
+        fill_noise_chunks(algo)
     return algo
 
 
@@ -374,9 +367,12 @@ def test_expo_td_target_bootstraps_the_selected_next_chunk():
     q, how = algo.target_next_q(next_obs)
     torch.manual_seed(8)
     with torch.no_grad():
-        best = algo.select(next_obs, algo.candidates(algo.policy_target, next_obs, algo.cfg.critic.target_sample_mode))
+        candidates = algo.candidates(algo.policy_target, next_obs, algo.cfg.critic.target_sample_mode)
+        best, _ = algo.select(next_obs, candidates)
         expected, _ = select_heads(algo.critic_target(next_obs, best), 2, "mean")
-    assert torch.equal(q, expected) and how == "min"
+    # the chosen rows of the candidates' scoring: the values of scoring them again, up to the kernels' rounding
+    torch.testing.assert_close(q, expected)
+    assert how == "min"
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -68,9 +68,10 @@ def compile_networks(algo: "Algorithm", how: str) -> None:
     `fallback_random` keeps eager's random-number streams inside the graphs, so a compiled run draws the same
     noise as an eager one. `nn.Module.compile` keeps parameter names, so checkpoints, EMA updates and optimisers
     are unaffected. A call site whose batch size changes (acting on however many envs finished their chunk) is
-    recompiled with dynamic shapes; past torch's recompile limit (EXPO's candidate shapes reach it) a site falls
-    back to eager. "cudagraphs" is inductor's reduce-overhead mode on the networks: it also captures CUDA graphs,
-    which removes the per-kernel launch cost that dominates these small MLPs on a GPU.
+    recompiled with dynamic shapes; past torch's recompile limit (8) a site would fall back to eager. EXPO, whose
+    candidates call the networks at the most shapes, compiled each at most 5 times in a toy-pointmaze run.
+    "cudagraphs" is inductor's reduce-overhead mode on the networks: it also captures CUDA graphs, which removes the
+    per-kernel launch cost that dominates these small MLPs on a GPU.
     """
     if how == "none":
         return

@@ -71,17 +71,21 @@ class EXPO(OffPolicyBaseline):
         return torch.cat([base, edited], 1)
 
     @torch.no_grad()
-    def select(self, obs: Tensor, candidates: Tensor, generator: torch.Generator | None = None) -> Tensor:
-        """Argmax over candidates [B, N, D] of the target critic's value (random-head min)."""
-        q = ensemble_value(score_candidates(self.critic_target, obs, candidates), self.cfg.expo.num_min_qs,
-                           self.cfg.critic.target_aggregation, generator)  # [B, N]
-        return pick(candidates, q.argmax(-1))
+    def select(self, obs: Tensor, candidates: Tensor,
+               generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+        """Argmax over candidates [B, N, D] of the target critic's value (random-head min): the chosen chunks
+        [B, D] and every target head's value of them [M, B]. The TD target reads those values instead of scoring
+        its chosen next chunks again: the same network on the same rows, so equal up to the kernels' rounding (bit
+        for bit at the cpu preset's shapes and in tests/fixtures/regression.json)."""
+        q = score_candidates(self.critic_target, obs, candidates)  # [M, B, N]
+        best = ensemble_value(q, self.cfg.expo.num_min_qs, self.cfg.critic.target_aggregation, generator).argmax(-1)
+        return pick(candidates, best), q[:, torch.arange(len(best), device=best.device), best]
 
     @torch.no_grad()
     def act(self, obs: Tensor, mode: str = "sde", generator: torch.Generator | None = None,
             frames: Tensor | None = None) -> Tensor:
         """Best of base and edited samples; `ode` samples the base by ODE and takes the edit policy's mode."""
-        return self.select(obs, self.candidates(self.policy_target, obs, mode, generator), generator)
+        return self.select(obs, self.candidates(self.policy_target, obs, mode, generator), generator)[0]
 
     def evaluation_policy(self):
         return self.policy_target if self.cfg.expo.evaluate == "base" else self
@@ -91,8 +95,8 @@ class EXPO(OffPolicyBaseline):
 
     def target_next_q(self, next_obs: Tensor, next_frames: Tensor | None = None) -> tuple[Tensor, str]:
         c = self.cfg.critic
-        actions = self.select(next_obs, self.candidates(self.policy_target, next_obs, c.target_sample_mode))
-        return select_heads(self.critic_target(next_obs, actions), self.cfg.expo.num_min_qs, c.target_aggregation)
+        _, next_q = self.select(next_obs, self.candidates(self.policy_target, next_obs, c.target_sample_mode))
+        return select_heads(next_q, self.cfg.expo.num_min_qs, c.target_aggregation)  # a fresh head subset
 
     def bootstrap(self, batch: SequenceBatch) -> Tensor:
         if self.cfg.expo.chunk_discount == "per_step":
