@@ -709,12 +709,13 @@ def main() -> None:
 
 def write_learner_cost(path: str, figures: dict) -> None:
     """The learner-cost figures as `--json` asks, with the commit and the command that measured them."""
+    import shlex
     import sys
     from pathlib import Path
 
     from ogpo.train.rundir import source_commit
 
-    command = "python benchmarks/update_throughput.py " + " ".join(sys.argv[1:])
+    command = "python benchmarks/update_throughput.py " + shlex.join(sys.argv[1:])
     out = {**figures, "commit": source_commit(), "command": command}
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     Path(path).write_text(json.dumps(out, indent=2) + "\n")
