@@ -144,7 +144,8 @@ PROVENANCE_KEYS = ("commit", "grid_file", "preset", "overrides")
 
 def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
     """What a run was produced from, as its directory records it: `commit` (provenance.json's git commits, joined;
-    None where the run predates them, "" where ogpo was no git checkout), `grid_file` (the sweep's --grid file; ""
+    None where the run predates them, "" where ogpo was no git checkout), `grid_file` (the sweep's --grid file,
+    relative to its git checkout where one holds it (`checkout_relative`); ""
     for flags only or no sweep; None where sweep.json predates it), `preset` (config.json) and `overrides` (the
     sweep's [set] / --set overrides, its variant's included; None for a run not made by a sweep)."""
     provenance = read_provenance(path)
@@ -153,7 +154,7 @@ def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
     elif "grid_file" not in sweep:
         grid_file = None  # a sweep.json written before sweeps recorded it
     else:
-        grid_file = sweep["grid_file"] or ""
+        grid_file = checkout_relative(sweep["grid_file"]) if sweep["grid_file"] else ""
     return {"commit": None if provenance is None else ", ".join(provenance["commits"]), "grid_file": grid_file,
             "preset": config.get("preset"), "overrides": None if sweep is None else sweep.get("overrides")}
 

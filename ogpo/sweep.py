@@ -39,7 +39,7 @@ from ogpo.envs.registry import get_task
 from ogpo.train.checkpoint import load_checkpoint, write_json_atomic
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
-from ogpo.train.rundir import hold_lock
+from ogpo.train.rundir import checkout_relative, hold_lock
 
 GRID_KEYS = ("tasks", "algos", "seeds", "preset", "set", "bc", "variants")
 RESERVED = {"train.task": "tasks", "train.algo": "algos", "train.seed": "seeds", "preset": "preset"}
@@ -169,7 +169,7 @@ def grid_from_args(args: argparse.Namespace) -> Grid:
         variants=[parse_variant(name, table) for name, table in data.get("variants", {}).items()],
         bc={task: Path(path) for task, path in bc.items()},
         only_variants=list(args.variants) if args.variants else None,
-        grid_file=args.grid,
+        grid_file=checkout_relative(args.grid) if args.grid else None,
     )
 
 

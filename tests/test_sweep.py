@@ -426,7 +426,8 @@ def test_cuda_runs_request_a_share_of_a_gpu_from_ray(tmp_path, monkeypatch, caps
 
 
 def test_each_run_records_the_grid_file_it_came_from(tmp_path):
-    """sweep.json names the --grid file as given (what `ogpo report` prints as the runs' provenance)."""
+    """sweep.json names the --grid file (what `ogpo report` prints as the runs' provenance): as given, or relative
+    to the git checkout holding it."""
     from ogpo.cli import build_parser
     from ogpo.sweep import expand, grid_from_args
 
@@ -440,3 +441,9 @@ def test_each_run_records_the_grid_file_it_came_from(tmp_path):
     assert from_file[0]["overrides"] == {**SMALL, "calql.critic_pretrain_steps": "20"}  # [set] and --set
     flags_only = records(["sweep", "--tasks", "toy-bimodal", "--algos", "ogpo+", "--out", str(tmp_path / "out")])
     assert [r["grid_file"] for r in flags_only] == [None]
+    # a grid inside a git checkout is named from the checkout's root, whichever directory the sweep ran from
+    (tmp_path / "repo" / ".git").mkdir(parents=True)
+    (tmp_path / "repo" / "grids").mkdir()
+    (tmp_path / "repo" / "grids" / "grid.toml").write_text(GRID)
+    in_checkout = records(sweep_args(tmp_path / "repo" / "grids" / "grid.toml", tmp_path / "out"))
+    assert {r["grid_file"] for r in in_checkout} == {"grids/grid.toml"}

@@ -82,6 +82,14 @@ def source_commit() -> str | None:
     return commit + ("+dirty" if dirty else "")
 
 
+def checkout_relative(path: str) -> str:
+    """`path` relative to the root of the git checkout that holds it (`docs/results/grids/lift.toml`), so that what a
+    run records names no machine's directories; as given where no checkout holds it."""
+    resolved = Path(path).resolve()
+    root = next((parent for parent in resolved.parents if (parent / ".git").exists()), None)
+    return path if root is None else resolved.relative_to(root).as_posix()
+
+
 def record_provenance(path: Path) -> None:
     """Add this process's `source_commit` to `path/provenance.json` (written at a run's start, extended by a
     resume that runs other code)."""
