@@ -18,7 +18,7 @@ from scipy import stats
 
 from ogpo import OGPOError
 from ogpo.config import RunConfig
-from ogpo.train.rundir import q_vs_mc_figure, read_provenance, read_q_vs_mc
+from ogpo.train.rundir import checkout_relative, q_vs_mc_figure, read_provenance, read_q_vs_mc
 
 CONFIDENCE = 0.95
 THRESHOLDS = (0.5, 0.8, 0.95)
