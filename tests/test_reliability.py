@@ -132,7 +132,9 @@ def test_full_disk_keeps_the_previous_checkpoint_and_rows(bc, tmp_path, monkeypa
 def test_sigterm_writes_a_checkpoint_and_exits_with_a_distinct_code(bc, tmp_path):
     cfg, bc_path = bc
     run = tmp_path / "run"
-    settings = {**RELIABLE, "train.env_steps": 100_000, "train.threads": 1}
+    # a budget the run never reaches, so it is still running when signalled; eager, because `train.compile auto`
+    # compiles runs this long, which on a loaded machine outlasts the wait for the first checkpoint
+    settings = {**RELIABLE, "train.env_steps": 100_000, "train.threads": 1, "train.compile": "none"}
     flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
     proc = subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
                              str(run), "--algo", "ogpo+", *flags], stderr=subprocess.PIPE, text=True)
