@@ -231,7 +231,8 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
     policy_dir = export_policy(root / "ogpo+", root / "policy")
-    log(f"[4/4] final evaluation of the export {policy_dir} ({final_episodes} fresh episodes, the same for both rules)")
+    log(f"[4/4] exported {policy_dir}; final evaluation of its networks ({final_episodes} fresh episodes, the same "
+        "for both rules)")
     seed = cfg.train.seed + FINAL_EVAL_SEED_OFFSET
     finals = {}
     for rule in sorted(DEMO_RULES, key=lambda r: r == final_rule):  # the headline rule last
