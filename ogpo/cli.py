@@ -282,7 +282,7 @@ def add_export(sub, argv: list[str]) -> None:
 
 
 def cmd_demo(args) -> dict:
-    """demos -> clip-BC -> OGPO+ fine-tuning -> 50-episode evaluation -> plot -> summary."""
+    """demos -> clip-BC -> OGPO+ fine-tuning -> export -> 50-episode evaluation of BC and both rules -> summary."""
     from ogpo.pipeline import demo
 
     overrides = _overrides(args)
@@ -293,10 +293,12 @@ def cmd_demo(args) -> dict:
 
 
 def add_demo(sub, argv: list[str]) -> None:
-    from ogpo.pipeline import DEMO_RULES
+    from ogpo.pipeline import DEMO_BUDGETS, DEMO_RULES, DEMO_TASK
 
-    p = sub.add_parser("demo", help="the whole pipeline on cube-single: demos, clip-BC, OGPO+, evaluation, plot")
-    p.add_argument("--task", default="cube-single")
+    p = sub.add_parser("demo", help=f"the whole pipeline on {DEMO_TASK}: demos, clip-BC, OGPO+, evaluation, plot")
+    p.add_argument("--task", default=DEMO_TASK,
+                   help=f"a task with a scripted expert (default {DEMO_TASK}; its fine-tuning budget: "
+                        f"{DEMO_BUDGETS[DEMO_TASK]['train.env_steps']} env steps, other tasks the preset's)")
     p.add_argument("--run-dir")
     p.add_argument("--seed", type=int)
     p.add_argument("--device")

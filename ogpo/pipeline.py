@@ -177,31 +177,46 @@ def finetune(policy: str | Path | None = None, run_dir: str | Path | None = None
     return {"run_dir": str(path), **train_online(cfg, path, init_checkpoint=policy, demos=demoset, progress=progress)}
 
 
+DEMO_TASK = "lift"
+"""`ogpo demo`'s task: robomimic lift, where the recipe takes every seed from a clip-BC start of 0.3-0.5 to >= 0.9
+by 15k env steps (docs/results/robomimic). On cube-single it moves far less in 40k (docs/results/demo)."""
+
 DEMO_SETTINGS = {"train.precision": "fp32"}
 """What `ogpo demo` pins on top of the preset: fp32, because `train.precision auto` picks bf16 on CPUs with native
 bf16 and fp32 elsewhere, and the demo's figure should not depend on which machine runs it."""
+
+DEMO_BUDGETS = {"lift": {"train.env_steps": 15_000}}
+"""The demo's fine-tuning budget per task, where it is not the preset's (cpu: 40k env steps)."""
 
 DEMO_RULES = {"acting": "acting rule", "online": "online actor"}
 """The two ways a fine-tuned OGPO+ policy acts, which `ogpo demo` evaluates on the same fresh episodes: the acting
 rule is how training rollouts act (the best of `actor.act_best_of_n` EMA-actor SDE chunks under the target critic,
 `ogpo eval --mode acting`, `load_policy(how="acting")`), the online actor its ODE (`ogpo eval`, the `eval/*`
-metrics)."""
+metrics). `ogpo demo` also evaluates the BC start on the same episodes: its "bc" figure."""
 
 
-def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset: str = "cpu",
+def demo_config(task: str = DEMO_TASK, preset: str = "cpu", overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The config `ogpo demo` runs: the preset's OGPO+ for `task`, its demo budget (`DEMO_BUDGETS`), fp32
+    (`DEMO_SETTINGS`), then `overrides`."""
+    pins = {**DEMO_SETTINGS, **DEMO_BUDGETS.get(task, {})}
+    return build_config(preset, task=task, algo="ogpo+", overrides={**pins, **(overrides or {})})
+
+
+def demo(task: str = DEMO_TASK, run_dir: str | Path | None = None, *, preset: str = "cpu",
          overrides: dict[str, Any] | None = None, final_episodes: int = 50, final_rule: str = "acting",
          log=print) -> dict:
     """The whole pipeline (`ogpo demo`): scripted demonstrations -> clip-BC -> OGPO+ fine-tuning -> a slim export
-    (`policy/`) -> a final evaluation on the same fresh episodes of both rules (`DEMO_RULES`), `final_rule` last.
-    fp32 is pinned (`DEMO_SETTINGS`).
+    (`policy/`) -> a final evaluation on the same fresh episodes of the BC start and of both rules (`DEMO_RULES`),
+    `final_rule` last. The config is `demo_config`'s.
 
     Arguments: `task` a task with a scripted expert; `run_dir` the folder for its `bc`, `ogpo+` and `policy`
     (default `runs/demo-<time>`); `preset` "cpu" or "paper"; `overrides` {"section.field": value};
     `final_episodes` episodes of each final evaluation; `final_rule` "acting" or "online", the rule the headline
     `final_success` is; `log` receives one line per stage and the closing summary line (default print).
 
-    Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success`, `finetune_start_success`,
-    `final_rule`, `final_success` (that rule's), `final_success_online`, `final_success_acting`,
+    Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success` (clip-BC's own check),
+    `finetune_start_success`, `final_rule`, `final_success` (that rule's), `final_success_bc` (the BC start on the
+    final episodes), `final_success_online`, `final_success_acting`,
     `final_episodes`, `env_steps`, `wall_time_s`, `run_dir`, `policy` (the export) and `plot` (the PNG of both
     rules' success against env steps).
 
@@ -220,7 +235,7 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
         raise OGPOError(f"final_rule {final_rule!r}: choose one of {', '.join(DEMO_RULES)}")
     start = time.time()
     root = _run_dir(run_dir, "demo")
-    cfg = build_config(preset, task=task, algo="ogpo+", overrides={**DEMO_SETTINGS, **(overrides or {})})
+    cfg = demo_config(task, preset, overrides)
     log(f"[1/4] {cfg.pretrain.num_demos} demonstrations of {cfg.train.task} from {get_task(cfg.train.task).demo_source}")
     (root / "bc").mkdir(parents=True, exist_ok=True)
     demos = generate_demos(cfg.train.task, cfg.pretrain.num_demos, cfg.train.seed + DEMO_SEED_OFFSET, root / "bc")
@@ -231,12 +246,13 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
     policy_dir = export_policy(root / "ogpo+", root / "policy")
-    log(f"[4/4] exported {policy_dir}; final evaluation of its networks ({final_episodes} fresh episodes, the same "
-        "for both rules)")
+    log(f"[4/4] exported {policy_dir}; final evaluation of the BC start and of the exported networks "
+        f"({final_episodes} fresh episodes, the same for each)")
     seed = cfg.train.seed + FINAL_EVAL_SEED_OFFSET
     finals = {}
-    for rule in sorted(DEMO_RULES, key=lambda r: r == final_rule):  # the headline rule last
-        actor, normalizer, meta = load_acting_policy(root / "ogpo+", cfg.train.device, rule=rule == "acting")
+    for rule in ["bc", *sorted(DEMO_RULES, key=lambda r: r == final_rule)]:  # the headline rule last
+        actor, normalizer, meta = load_acting_policy(root / ("bc" if rule == "bc" else "ogpo+"), cfg.train.device,
+                                                     rule=rule == "acting")
         env_task = task_from_metadata(meta["task"])
         result = (evaluate_acting_rule(env_task, actor, normalizer, final_episodes, cfg.train.eval_envs, seed,
                                        cfg.train.device) if rule == "acting" else
@@ -245,15 +261,16 @@ def demo(task: str = "cube-single", run_dir: str | Path | None = None, *, preset
         finals[rule] = result["eval/success_rate"]
     wall = time.time() - start
     other = next(rule for rule in DEMO_RULES if rule != final_rule)
-    log(f"{env_task.name}: BC {bc['bc_success']:.2f} -> {finals[final_rule]:.2f} success of the {DEMO_RULES[final_rule]} "
-        f"on {final_episodes} fresh episodes (the {DEMO_RULES[other]}: {finals[other]:.2f}), "
-        f"{ft['env_steps']} env steps, {int(wall // 60)} min {int(wall % 60)} s")
+    log(f"{env_task.name}: BC start {finals['bc']:.2f} -> {finals[final_rule]:.2f} success of the "
+        f"{DEMO_RULES[final_rule]} on the same {final_episodes} fresh episodes (the {DEMO_RULES[other]}: "
+        f"{finals[other]:.2f}), {ft['env_steps']} env steps, {int(wall // 60)} min {int(wall % 60)} s")
     return {"task": env_task.name, "bc_success": bc["bc_success"], "finetune_start_success": ft["start_success"],
-            "final_rule": final_rule, "final_success": finals[final_rule], "final_success_online": finals["online"],
+            "final_rule": final_rule, "final_success": finals[final_rule], "final_success_bc": finals["bc"],
+            "final_success_online": finals["online"],
             "final_success_acting": finals["acting"], "final_episodes": final_episodes,
             "env_steps": ft["env_steps"], "wall_time_s": round(wall, 1), "run_dir": str(root),
             "policy": str(policy_dir), "plot": str(root / "ogpo+" / "success_vs_env_steps.png")}
 
 
-__all__ = ["DEMO_RULES", "DEMO_SEED_OFFSET", "DEMO_SETTINGS", "FINAL_EVAL_SEED_OFFSET", "demo", "finetune",
-           "finetune_config", "generate_demos", "load_or_generate_demos", "pretrain"]
+__all__ = ["DEMO_BUDGETS", "DEMO_RULES", "DEMO_SEED_OFFSET", "DEMO_SETTINGS", "DEMO_TASK", "FINAL_EVAL_SEED_OFFSET",
+           "demo", "demo_config", "finetune", "finetune_config", "generate_demos", "load_or_generate_demos", "pretrain"]

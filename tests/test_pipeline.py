@@ -224,17 +224,32 @@ def test_cube_single_through_every_cli_command(tmp_path, capsys):
     assert main(["eval", "--checkpoint", str(tmp_path / "ogpo+ca"), "--episodes", "3", "--envs", "3"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0
-    assert main(["demo", "--run-dir", str(tmp_path / "demo"), "--final-episodes", "2", "--pretrain.num_demos", "3",
-                 *small, *finetune_args]) == 0
+    assert main(["demo", "--task", "cube-single", "--run-dir", str(tmp_path / "demo"), "--final-episodes", "2",
+                 "--pretrain.num_demos", "3", *small, *finetune_args]) == 0
     printed = capsys.readouterr().out
     closing, summary = printed[printed.index("[4/4]"):].split("\n", 2)[1:]
     summary = json.loads(summary)
-    assert {"bc_success", "final_success_online", "final_success_acting", "env_steps", "wall_time_s"} <= set(summary)
-    # the headline is the acting rule's figure, and the closing line names it and gives the other rule's
+    assert {"bc_success", "final_success_bc", "final_success_online", "final_success_acting", "env_steps",
+            "wall_time_s"} <= set(summary)
+    # the headline is the acting rule's figure, and the closing line names it, gives the other rule's and starts from
+    # the BC start's figure on the same final episodes
     assert summary["final_rule"] == "acting" and summary["final_success"] == summary["final_success_acting"]
     assert "acting rule" in closing and f"the online actor: {summary['final_success_online']:.2f}" in closing
+    assert closing.startswith(f"cube-single: BC start {summary['final_success_bc']:.2f} -> "
+                              f"{summary['final_success']:.2f}")
     assert (tmp_path / "demo" / "ogpo+" / "success_vs_env_steps.png").exists()
     assert load_policy(summary["policy"]).act(np.zeros(get_task("cube-single").obs_dim)).ndim == 2  # the export
+
+
+def test_demo_runs_lift_on_its_own_budget_in_fp32():
+    from ogpo.pipeline import DEMO_TASK, demo_config
+
+    cfg = demo_config()
+    assert (DEMO_TASK, cfg.train.task, cfg.train.algo) == ("lift", "lift", "ogpo+")
+    assert (cfg.train.env_steps, cfg.train.precision, cfg.train.success_bonus) == (15_000, "fp32", 5.0)
+    assert demo_config("cube-single").train.env_steps == build_config("cpu", task="cube-single").train.env_steps
+    mine = demo_config(overrides={"train.env_steps": 500, "train.precision": "bf16"}).train  # a user's flags win
+    assert (mine.env_steps, mine.precision) == (500, "bf16")
 
 
 def test_bad_inputs_get_clear_messages(tmp_path, capsys):
