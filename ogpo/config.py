@@ -153,7 +153,10 @@ class PretrainConfig:
     clip_ceiling: float = 0.5
     """An evaluation above this overshot the weak start: roll back to the previous one and evaluate twice as often."""
     clip_rollbacks: int = 3
-    """Most rollbacks before an overshooting checkpoint is accepted (reported as `bc_overshoot`)."""
+    """Most rollbacks; an overshoot after them is reported as `bc_overshoot` and handled by `accept_overshoot`."""
+    accept_overshoot: bool = False
+    """After the last rollback, keep an overshooting checkpoint (true: ogpo before 2026-12-21) instead of the
+    previous evaluation's, below the threshold (false), so the start never exceeds the ceiling on its own check."""
 
 
 @dataclass

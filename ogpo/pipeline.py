@@ -242,7 +242,9 @@ def demo(task: str = DEMO_TASK, run_dir: str | Path | None = None, *, preset: st
     log(f"      expert success {demos.success.mean():.2f}, {len(demos.observations)} steps")
     log(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
     bc = train_bc(cfg, root / "bc", demos)
-    log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f}")
+    fallback = " (the check before an overshoot past the ceiling)" if bc["bc_overshoot"] else ""
+    log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f} on "
+        f"{cfg.pretrain.eval_episodes} episodes{fallback}")
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
     policy_dir = export_policy(root / "ogpo+", root / "policy")

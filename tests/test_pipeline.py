@@ -87,11 +87,29 @@ def test_clip_bc_rolls_back_when_success_overshoots_the_ceiling(tmp_path):
     # halves the evaluation interval.
     assert steps[:3] == [400, 800, 1200] and summary["bc_rollbacks"] >= 1
     assert steps[3:] == [800 + 400 // 2**k for k in range(1, summary["bc_rollbacks"] + 1)][: len(steps) - 3]
-    assert summary["clipped"] and summary["bc_overshoot"] == (summary["bc_success"] > 0.65)
-    if summary["bc_rollbacks"] < cfg.pretrain.clip_rollbacks:
+    assert summary["clipped"] and summary["bc_success"] <= 0.65  # never above the ceiling
+    if not summary["bc_overshoot"]:
         assert 0.55 <= summary["bc_success"] <= 0.65
     meta, _ = load_checkpoint(tmp_path)
     assert meta["bc_success"] == summary["bc_success"] and meta["bc_steps"] == summary["bc_steps"]
+
+
+@pytest.mark.parametrize("accept", [False, True])
+def test_an_overshoot_after_the_last_rollback_falls_back_to_the_previous_start(tmp_path, accept):
+    overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 3000, "pretrain.eval_every": 400,
+                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.55, "pretrain.clip_ceiling": 0.65,
+                 "pretrain.clip_rollbacks": 0, "pretrain.accept_overshoot": accept,
+                 # the trajectory of the test above: 0.3, 0.5, 0.8 at steps 400, 800, 1200
+                 "policy.obs_norm": "std", "policy.obs_clip": 0.0, "policy.clip_ode": True}
+    cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
+    summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["bc_step"] for r in rows] == [400, 800, 1200] and rows[-1]["eval/success_rate"] > 0.65
+    start = rows[-1] if accept else rows[-2]  # the overshoot itself, or the evaluation before it
+    assert (summary["bc_steps"], summary["bc_success"]) == (start["bc_step"], start["eval/success_rate"])
+    assert summary["clipped"] and summary["bc_overshoot"] and summary["bc_rollbacks"] == 0
+    meta, _ = load_checkpoint(tmp_path)
+    assert (meta["bc_steps"], meta["bc_success"]) == (summary["bc_steps"], summary["bc_success"])
 
 
 def _comparable(rows):

@@ -2,7 +2,8 @@
 evaluated success reaches `pretrain.clip_threshold`, so fine-tuning starts from a weak policy as in the paper
 (at most 50% success). Success can jump past the ceiling between two evaluations (lift: 0.24 -> 0.64 in 100
 steps); then training resumes from the previous evaluation with evaluations twice as frequent, up to
-`clip_rollbacks` times.
+`clip_rollbacks` times. An overshoot after those falls back to the previous evaluation's checkpoint, just under
+the threshold (`pretrain.accept_overshoot false`), so the start never exceeds the ceiling on its own check.
 
 SIGTERM or SIGINT stops after the current gradient step with a checkpoint `checkpoints/stopped` (network,
 optimiser, the rollback snapshot, RNG and counters) that `ogpo pretrain --resume RUN` continues exactly; until
@@ -55,6 +56,8 @@ class Progress:
     """Summed BC loss since the last evaluation."""
     previous_step: int = 0
     """The step of the last evaluation below the clip threshold (or 0): where a rollback returns to."""
+    previous_success: float | None = None
+    """That evaluation's success (None before the first): the start an overshoot falls back to."""
 
 
 class ClipBC:
@@ -120,8 +123,9 @@ class ClipBC:
 
     def evaluate_and_clip(self, eval_envs: VecEnv, bar: tqdm, loss: float) -> bool:
         """Evaluate and log; then the clip rule: an overshoot past `clip_ceiling` rolls back to the previous
-        evaluation (at most `clip_rollbacks` times) and evaluates twice as often; otherwise the policy is the run's
-        `bc` checkpoint. Returns whether BC is done (success reached `clip_threshold`)."""
+        evaluation (at most `clip_rollbacks` times) and evaluates twice as often, and after those the start is the
+        previous evaluation's (`accept_overshoot` keeps the overshoot); otherwise the policy is the run's `bc`
+        checkpoint. Returns whether BC is done (success reached `clip_threshold`, or the fallback)."""
         p, t, progress, summary = self.p, self.cfg.train, self.progress, self.progress.summary
         self.policy.eval()
         result = evaluate(self.task, self.policy, self.normalizer, p.eval_episodes, t.eval_envs, t.seed + 1,
@@ -142,13 +146,21 @@ class ClipBC:
             summary["bc_rollbacks"] += 1
             bar.n = progress.done
             return False
+        if (self.clip and success > p.clip_ceiling and not p.accept_overshoot
+                and progress.previous_success is not None):
+            # Out of rollbacks: the weak start must stay under the ceiling, so it is the previous evaluation's
+            # checkpoint (saved as `bc` then), just under the threshold.
+            self.policy.load_state_dict(self.previous[0])
+            summary.update(bc_steps=progress.previous_step, bc_success=progress.previous_success, clipped=True,
+                           bc_overshoot=True)
+            return True
         summary.update(bc_steps=progress.done, bc_success=success)
         save_checkpoint(self.run.checkpoints, "bc", {"policy": self.policy.state_dict()},
                         {**self.meta, "bc_steps": progress.done, "bc_success": success})
         if self.clip and success >= p.clip_threshold:
             summary.update(clipped=True, bc_overshoot=success > p.clip_ceiling)
             return True
-        progress.previous_step = progress.done
+        progress.previous_step, progress.previous_success = progress.done, success
         self.previous = (copy.deepcopy(self.policy.state_dict()), copy.deepcopy(self.optimizer.state_dict()))
         return False
 
