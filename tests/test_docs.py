@@ -18,7 +18,7 @@ README = ROOT / "README.md"
 DOCS = sorted([README, *(ROOT / "docs").rglob("*.md")])
 QUICK_START = "## Quick start"
 FIRST_LINES = (
-    "make demo   # creates .venv, installs ogpo (CPU torch), runs demos -> clip-BC -> OGPO+ -> eval on cube-single",
+    "make demo   # creates .venv, installs ogpo (CPU torch), runs demos -> clip-BC -> OGPO+ -> eval on robomimic lift",
     "make test   # creates .venv, installs ogpo with test extras, runs the test suite",
 )
 MAX_README_LINES = 200
