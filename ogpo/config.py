@@ -157,6 +157,9 @@ class PretrainConfig:
     accept_overshoot: bool = False
     """After the last rollback, keep an overshooting checkpoint (true: ogpo before 2026-12-21) instead of the
     previous evaluation's, below the threshold (false), so the start never exceeds the ceiling on its own check."""
+    confirm_episodes: int = 0
+    """Before clip-BC hands over a clipped start, evaluate it on this many fresh episodes (initial states no check
+    saw); above the ceiling, step back to the previous check below the threshold and confirm that. 0: off."""
 
 
 @dataclass
@@ -502,7 +505,7 @@ RANGES: dict[str, tuple[float | None, float | None]] = {
                                           "critic_warmup_updates", "bc_weight", "act_heads")},
     "actor.tau": (0, 1), "actor.success_min_steps": (-1, None),
     **{f"pretrain.{k}": (1, None) for k in ("num_demos", "batch_size", "eval_every")},
-    **{f"pretrain.{k}": (0, None) for k in ("max_steps", "lr", "eval_episodes", "clip_rollbacks")},
+    **{f"pretrain.{k}": (0, None) for k in ("max_steps", "lr", "eval_episodes", "clip_rollbacks", "confirm_episodes")},
 }
 
 

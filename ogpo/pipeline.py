@@ -84,7 +84,9 @@ def pretrain(task: str | None = None, run_dir: str | Path | None = None, *, demo
     (on the demonstrations it recorded, unless `demos` is given); `progress` show a progress bar.
 
     Returns the summary `ogpo pretrain` prints, a dict with keys `run_dir`, `policy_kind`, `bc_steps`,
-    `bc_success`, `clipped`, `bc_overshoot`, `bc_rollbacks` and `checkpoint`.
+    `bc_success`, `clipped`, `bc_overshoot`, `bc_rollbacks` and `checkpoint`; with `pretrain.confirm_episodes`
+    (the cpu preset's robomimic tasks) also `bc_check_success` and `bc_confirmed`, and `bc_success` is then the
+    start's figure on the confirmation's fresh episodes.
 
     Example:
 
@@ -214,7 +216,8 @@ def demo(task: str = DEMO_TASK, run_dir: str | Path | None = None, *, preset: st
     `final_episodes` episodes of each final evaluation; `final_rule` "acting" or "online", the rule the headline
     `final_success` is; `log` receives one line per stage and the closing summary line (default print).
 
-    Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success` (clip-BC's own check),
+    Returns the summary `ogpo demo` prints, a dict with keys `task`, `bc_success` (clip-BC's figure: its
+    confirmation where it runs one, else its check),
     `finetune_start_success`, `final_rule`, `final_success` (that rule's), `final_success_bc` (the BC start on the
     final episodes), `final_success_online`, `final_success_acting`,
     `final_episodes`, `env_steps`, `wall_time_s`, `run_dir`, `policy` (the export) and `plot` (the PNG of both
@@ -243,8 +246,14 @@ def demo(task: str = DEMO_TASK, run_dir: str | Path | None = None, *, preset: st
     log(f"[2/4] clip-BC until success >= {cfg.pretrain.clip_threshold}")
     bc = train_bc(cfg, root / "bc", demos)
     fallback = " (the check before an overshoot past the ceiling)" if bc["bc_overshoot"] else ""
-    log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f} on "
-        f"{cfg.pretrain.eval_episodes} episodes{fallback}")
+    if "bc_confirmed" in bc:
+        verdict = "confirmed" if bc["bc_confirmed"] else f"above the ceiling {cfg.pretrain.clip_ceiling} on every try"
+        log(f"      BC start: {bc['bc_steps']} steps, success {bc['bc_check_success']:.2f} on its "
+            f"{cfg.pretrain.eval_episodes}-episode check{fallback}, {bc['bc_success']:.2f} on "
+            f"{cfg.pretrain.confirm_episodes} fresh episodes ({verdict})")
+    else:
+        log(f"      BC stopped after {bc['bc_steps']} steps at success {bc['bc_success']:.2f} on "
+            f"{cfg.pretrain.eval_episodes} episodes{fallback}")
     log(f"[3/4] OGPO+ fine-tuning for {cfg.train.env_steps} env steps")
     ft = train_online(cfg, root / "ogpo+", init_checkpoint=root / "bc")
     policy_dir = export_policy(root / "ogpo+", root / "policy")

@@ -282,15 +282,18 @@ class Plan:
 
 
 def bc_finished(path: Path) -> bool:
-    """clip-BC saves its checkpoint at every evaluation below the threshold; it is finished once one reached the
-    threshold or the step budget. A start that a signal stopped (its newest checkpoint is the `bc-stopped` one) is
-    not, and is rebuilt, which gives the same start: demonstrations and training are seeded."""
+    """clip-BC saves its checkpoint at every evaluation below the threshold, and its start as handed over with
+    `finished` (starts built before that: once one reached the threshold or the step budget). A start that a
+    signal stopped (its newest checkpoint is the `bc-stopped` one) is not, and is rebuilt, which gives the same
+    start: demonstrations and training are seeded."""
     try:
         meta, _ = load_checkpoint(path, groups=())
     except OGPOError:
         return False
     if meta.get("kind") != "bc":
         return False
+    if meta.get("finished"):
+        return True
     p = meta["config"]["pretrain"]
     clipped = 0 < p["clip_threshold"] <= 1 and meta["bc_success"] >= p["clip_threshold"]
     return clipped or meta["bc_steps"] >= p["max_steps"]

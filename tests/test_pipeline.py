@@ -14,9 +14,10 @@ from ogpo.deploy import load_policy
 from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_reward
 from ogpo.train.checkpoint import load_checkpoint
-from ogpo.train.evaluate import load_acting_policy
+from ogpo.train.evaluate import evaluate, load_acting_policy
+from ogpo.sweep import bc_finished
 from ogpo.train.online import finetune
-from ogpo.train.pretrain import pretrain
+from ogpo.train.pretrain import CONFIRM_SEED_OFFSET, pretrain
 from ogpo.train.rundir import SUCCESS_CURVES, RunDir, success_curves
 
 POINTMAZE_SMALL = {
@@ -110,6 +111,33 @@ def test_an_overshoot_after_the_last_rollback_falls_back_to_the_previous_start(t
     assert summary["clipped"] and summary["bc_overshoot"] and summary["bc_rollbacks"] == 0
     meta, _ = load_checkpoint(tmp_path)
     assert (meta["bc_steps"], meta["bc_success"]) == (summary["bc_steps"], summary["bc_success"])
+    assert bc_finished(tmp_path)  # a sweep reuses the start below the threshold instead of rebuilding it
+
+
+def test_a_start_above_the_ceiling_on_fresh_episodes_steps_back_to_an_earlier_check(tmp_path):
+    overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 3000, "pretrain.eval_every": 400,
+                 "pretrain.eval_episodes": 10, "pretrain.clip_threshold": 0.55, "pretrain.clip_ceiling": 0.65,
+                 "pretrain.clip_rollbacks": 0, "pretrain.accept_overshoot": True, "pretrain.confirm_episodes": 20,
+                 # the trajectory of the tests above: 0.3, 0.5, 0.8 at steps 400, 800, 1200, the overshoot kept
+                 "policy.obs_norm": "std", "policy.obs_clip": 0.0, "policy.clip_ode": True}
+    cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
+    summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(40, 0), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    checks = {r["bc_step"]: r["eval/success_rate"] for r in rows if "eval/success_rate" in r}
+    confirmations = [(r["bc_step"], r["confirm/success_rate"]) for r in rows if "confirm/success_rate" in r]
+    assert list(checks) == [400, 800, 1200] and checks[1200] > 0.65
+    assert all(r["confirm/episodes"] == 20 for r in rows if "confirm/episodes" in r)
+    # newest first: the kept overshoot, then each check below the threshold before it, until one passes
+    assert [step for step, _ in confirmations] == [1200, 800, 400][: len(confirmations)] and len(confirmations) >= 2
+    assert all(success > 0.65 for _, success in confirmations[:-1])
+    step, success = confirmations[-1]
+    assert summary["bc_confirmed"] == (success <= 0.65) and summary["clipped"]
+    assert (summary["bc_steps"], summary["bc_success"], summary["bc_check_success"]) == (step, success, checks[step])
+    policy, normalizer, meta = load_acting_policy(tmp_path)
+    assert (meta["bc_steps"], meta["bc_success"], meta["finished"]) == (step, success, True)
+    rerun = evaluate(get_task("toy-pointmaze"), policy, normalizer, 20, cfg.train.eval_envs,
+                     cfg.train.seed + CONFIRM_SEED_OFFSET, cfg.train.eval_mode)
+    assert rerun["eval/success_rate"] == success  # the checkpoint holds the network that was confirmed
 
 
 def _comparable(rows):
@@ -265,6 +293,8 @@ def test_demo_runs_lift_on_its_own_budget_in_fp32():
     cfg = demo_config()
     assert (DEMO_TASK, cfg.train.task, cfg.train.algo) == ("lift", "lift", "ogpo+")
     assert (cfg.train.env_steps, cfg.train.precision, cfg.train.success_bonus) == (15_000, "fp32", 5.0)
+    assert (cfg.pretrain.eval_episodes, cfg.pretrain.confirm_episodes) == (25, 50)  # the start is confirmed
+    assert build_config("paper", task="lift").pretrain.confirm_episodes == 0  # the authors' recipe has no such step
     assert demo_config("cube-single").train.env_steps == build_config("cpu", task="cube-single").train.env_steps
     mine = demo_config(overrides={"train.env_steps": 500, "train.precision": "bf16"}).train  # a user's flags win
     assert (mine.env_steps, mine.precision) == (500, "bf16")

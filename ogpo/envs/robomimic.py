@@ -250,8 +250,10 @@ _DEEP = {"policy.num_layers": 5, "critic.num_layers": 5, "train.warmup_env_steps
 # Failed episodes run to the 300-800 step limit, so each clip-BC check costs up to 25 x 800 env steps. Lift's BC
 # success jumps by 0.4 within 100 steps, hence its frequent checks; the other tasks need thousands of BC steps
 # (can: about 5k), where a check every 100 steps cost more simulation than the whole fine-tuning budget. An
-# overshoot past the ceiling still rolls back and halves the interval (train/pretrain.py).
-_CPU_BC_CHECKS = {"pretrain.eval_every": 500, "pretrain.eval_episodes": 25}
+# overshoot past the ceiling still rolls back and halves the interval (train/pretrain.py). A 25-episode check is
+# +-0.2, and the start is the check that happened to read low among many near the jump (lift: a check of 0.40 read
+# 0.62 on 50 fresh episodes), so the start is confirmed on 50 fresh episodes before it is handed over.
+_CPU_BC_CHECKS = {"pretrain.eval_every": 500, "pretrain.eval_episodes": 25, "pretrain.confirm_episodes": 50}
 _TASK_DEFAULTS = {
     "lift": {"cpu": {"pretrain.eval_every": 100}}, "can": {}, "square": {},
     "tool_hang": {"paper": {**_LONG_HORIZON, **_DEEP}, "cpu": _LONG_HORIZON},

@@ -4,6 +4,9 @@ evaluated success reaches `pretrain.clip_threshold`, so fine-tuning starts from 
 steps); then training resumes from the previous evaluation with evaluations twice as frequent, up to
 `clip_rollbacks` times. An overshoot after those falls back to the previous evaluation's checkpoint, just under
 the threshold (`pretrain.accept_overshoot false`), so the start never exceeds the ceiling on its own check.
+The start chosen is the check that read low among many near the jump, so with `pretrain.confirm_episodes` it is
+evaluated again on fresh episodes before it is handed over, stepping back to earlier checks while that figure
+exceeds the ceiling.
 
 SIGTERM or SIGINT stops after the current gradient step with a checkpoint `checkpoints/stopped` (network,
 optimiser, the rollback snapshot, RNG and counters) that `ogpo pretrain --resume RUN` continues exactly; until
@@ -14,7 +17,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import torch
@@ -39,6 +42,11 @@ from ogpo.utils import StopSignals, rng_state, seed_everything, set_rng_state, t
 
 STOPPED = "stopped"
 """The checkpoint a graceful stop writes; `meta.json` kind `bc-stopped`."""
+CONFIRM_FALLBACKS = 3
+"""Checks below the threshold kept (with their networks) for a start that fails its confirmation to step back to."""
+CONFIRM_SEED_OFFSET = 500
+"""The confirmation's episodes are seeded `train.seed` + this: initial states apart from the checks' (seed + 1),
+fine-tuning's and the demo's final evaluation's."""
 
 
 @dataclass
@@ -58,6 +66,9 @@ class Progress:
     """The step of the last evaluation below the clip threshold (or 0): where a rollback returns to."""
     previous_success: float | None = None
     """That evaluation's success (None before the first): the start an overshoot falls back to."""
+    below: list = field(default_factory=list)
+    """[BC step, success] of the newest `CONFIRM_FALLBACKS` checks below the threshold, oldest first: where a start
+    that fails its confirmation steps back to (their networks are `ClipBC.below_states`)."""
 
 
 class ClipBC:
@@ -82,6 +93,8 @@ class ClipBC:
             "bc_overshoot": False, "bc_rollbacks": 0})
         self.previous = (copy.deepcopy(self.policy.state_dict()), copy.deepcopy(self.optimizer.state_dict()))
         """(policy state, optimiser state) at the last evaluation below the clip threshold, or the start."""
+        self.below_states: list[dict] = []
+        """The policy states of `progress.below`'s checks."""
 
     def restore(self, saved: dict, states: dict) -> None:
         """Continue the stopped run whose checkpoint is (`saved` meta, `states`), on the same demonstrations."""
@@ -94,13 +107,15 @@ class ClipBC:
         self.optimizer.load_state_dict(states["optimizer"])
         self.progress = Progress(**saved["loop"])
         self.previous = (states["previous_policy"], states["previous_optimizer"])
+        self.below_states = [states[f"below_policy_{i}"] for i in range(len(self.progress.below))]
         set_rng_state(states["rng"], saved["rng"])
 
     def save_stopped(self, signal_name: str) -> None:
         """Checkpoint everything as `checkpoints/stopped`, then raise `Interrupted`."""
         rng_tensors, rng_meta = rng_state()
         groups = {"policy": self.policy.state_dict(), "optimizer": self.optimizer.state_dict(),
-                  "previous_policy": self.previous[0], "previous_optimizer": self.previous[1], "rng": rng_tensors}
+                  "previous_policy": self.previous[0], "previous_optimizer": self.previous[1], "rng": rng_tensors,
+                  **{f"below_policy_{i}": state for i, state in enumerate(self.below_states)}}
         save_checkpoint(self.run.checkpoints, STOPPED, groups, {**self.meta, "kind": "bc-stopped",
                                                                 "loop": asdict(self.progress), "rng": rng_meta,
                                                                 "metric_rows": self.run.num_rows})
@@ -162,7 +177,37 @@ class ClipBC:
             return True
         progress.previous_step, progress.previous_success = progress.done, success
         self.previous = (copy.deepcopy(self.policy.state_dict()), copy.deepcopy(self.optimizer.state_dict()))
+        progress.below = (progress.below + [[progress.done, success]])[-CONFIRM_FALLBACKS:]
+        self.below_states = (self.below_states + [self.previous[0]])[-CONFIRM_FALLBACKS:]
         return False
+
+    def confirm(self) -> None:
+        """Evaluate the clipped start on `confirm_episodes` fresh episodes and make that its `bc_success` (the
+        check's figure becomes `bc_check_success`). Above the ceiling, the start steps back to the newest kept
+        check below the threshold before it, which is confirmed in turn; `bc_confirmed` says whether one passed
+        (if none did, the start is the earliest tried)."""
+        p, t, summary = self.p, self.cfg.train, self.progress.summary
+        chosen = [summary["bc_steps"], summary["bc_success"]], copy.deepcopy(self.policy.state_dict())
+        earlier = [(check, state) for check, state in zip(self.progress.below, self.below_states)
+                   if check[0] < summary["bc_steps"]]
+        seed = t.seed + CONFIRM_SEED_OFFSET
+        envs = make_eval_envs(self.task, p.confirm_episodes, t.eval_envs, seed, t.env_workers, t.env_fault_limit,
+                              t.env_fault_window)
+        self.policy.eval()
+        try:
+            for (step, check_success), state in [chosen, *reversed(earlier)]:
+                self.policy.load_state_dict(state)
+                result = evaluate(self.task, self.policy, self.normalizer, p.confirm_episodes, t.eval_envs, seed,
+                                  t.eval_mode, self.device, envs)
+                self.run.log("pretrain", 0, {"bc_step": step, **{key.replace("eval/", "confirm/", 1): value
+                                                                  for key, value in result.items()}}, step=step)
+                success = result["eval/success_rate"]
+                summary.update(bc_steps=step, bc_success=success, bc_check_success=check_success,
+                               bc_confirmed=success <= p.clip_ceiling)
+                if summary["bc_confirmed"]:
+                    break
+        finally:
+            envs.close()
 
 
 def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progress: bool = True,
@@ -210,6 +255,11 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
                     continue
                 if bc.evaluate_and_clip(eval_envs, bar, loss):
                     break
+            if bc.progress.summary["clipped"] and p.confirm_episodes > 0:
+                bc.confirm()
+            # The start as handed over: its network and the whole summary (a sweep reads `finished`).
+            save_checkpoint(run.checkpoints, "bc", {"policy": bc.policy.state_dict()},
+                            {**meta, **bc.progress.summary, "finished": True})
     finally:
         bar.close()
         eval_envs.close()
