@@ -338,7 +338,7 @@ def record_outcome(out: Path, outcome: "Outcome") -> None:
 
 # Overrides that decide only how a run is saved and logged, never what it learns: a grid may change them between
 # sweeps (say, to checkpoint more often before a long resume), and a resumed run takes the new values.
-BOOKKEEPING_KEYS = ("train.checkpoint_every", "train.log_every")
+BOOKKEEPING_KEYS = ("train.checkpoint_every", "train.keep_checkpoints", "train.log_every")
 
 
 def learning_overrides(overrides: dict) -> dict:

@@ -189,11 +189,14 @@ def test_a_resumed_run_takes_new_bookkeeping_overrides_and_learns_the_same(local
     (cut / "sweep.json").write_text(record)
     finetune(cfg, cut, init_checkpoint=out / "toy-bimodal/bc", progress=False, stop_after_env_steps=96)
 
-    assert main(sweep_args(grid, out, "--local", "--set", "train.checkpoint_every=48")) == 0
+    assert main(sweep_args(grid, out, "--local", "--set", "train.checkpoint_every=48",
+                           "--set", "train.keep_checkpoints=9")) == 0
     lines = run_lines(capsys.readouterr().out)
     assert lines.pop("ogpo+/seed0") == ["resumed", "finished"] and set(map(tuple, lines.values())) == {("skipped",)}
-    assert json.loads((cut / "config.json").read_text())["train"]["checkpoint_every"] == 48
-    assert json.loads((cut / "sweep.json").read_text())["overrides"]["train.checkpoint_every"] == 48
+    train = json.loads((cut / "config.json").read_text())["train"]
+    assert (train["checkpoint_every"], train["keep_checkpoints"]) == (48, 9)
+    overrides = json.loads((cut / "sweep.json").read_text())["overrides"]
+    assert (overrides["train.checkpoint_every"], overrides["train.keep_checkpoints"]) == (48, 9)
     assert rows(cut) == full_rows  # checkpointing more often changes nothing the run learns or logs
 
 
