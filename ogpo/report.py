@@ -108,6 +108,8 @@ class Run:
     eval_every: int
     eval_episodes: int
     """Episodes per evaluation point: train.eval_episodes."""
+    final_episodes: int
+    """Episodes of the last evaluation (train.endpoint_eval_episodes where a run set it)."""
     steps: np.ndarray
     """(E,) env steps of the online evaluations, increasing, the first at 0 (the BC start)."""
     success: np.ndarray
@@ -226,6 +228,7 @@ def load_run(path: Path, label_by: tuple[str, ...] = (), max_env_steps: int | No
     budget = train["env_steps"] if max_env_steps is None else min(train["env_steps"], max_env_steps)
     return Run(path=path, task=train["task"], label=label, seed=train["seed"], env_steps=budget,
                eval_every=train["eval_every"], eval_episodes=train["eval_episodes"],
+               final_episodes=int(evals[-1].get(f"{metric}/episodes", train["eval_episodes"])),
                steps=np.array([row["env_steps"] for row in evals], dtype=float),
                success=np.array([row[key] for row in evals], dtype=float),
                provenance=run_provenance(path, config, sweep),
@@ -281,6 +284,7 @@ def summarize(runs: list[Run], root: Path | None = None) -> dict:
         "env_steps": sorted({r.env_steps for r in runs}), "evaluated_to": int(grid[-1]),
         "eval_every": min(r.eval_every for r in runs),
         "eval_episodes": sorted({r.eval_episodes for r in runs}),
+        "final_episodes": sorted({r.final_episodes for r in runs}),
         "start": float(mean[0]),
         "final": {"mean": float(final_mean), "ci": None if final_half is None else float(final_half),
                   "values": final.tolist()},
@@ -364,7 +368,13 @@ def _row(label: str, s: dict) -> list[str]:
     dip_cell = f"{s['dip']['value']:.2f}" + (f" at {s['dip']['env_steps']:,}" if s["dip"]["value"] > 0 else "")
     return [label, str(n), f"{s['start']:.2f}", final, final_iqm,
             *(_steps_cell(s["steps_to"][str(t)], n) for t in THRESHOLDS), dip_cell,
-            env_steps_cell(s), "/".join(map(str, s["eval_episodes"]))]
+            env_steps_cell(s), episodes_cell(s)]
+
+
+def episodes_cell(s: dict) -> str:
+    """`50`, or `25 (final 50)` where the final evaluation ran more episodes than those between."""
+    between, final = ("/".join(map(str, s[key])) for key in ("eval_episodes", "final_episodes"))
+    return between if final == between else f"{between} (final {final})"
 
 
 def env_steps_cell(s: dict) -> str:

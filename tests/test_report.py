@@ -166,6 +166,18 @@ def test_cli_writes_plot_markdown_and_json(tmp_path, capsys):
     assert "| 1 | 0.40 | 0.90 | — |" in dppo_row
 
 
+def test_the_episodes_column_names_a_final_evaluation_larger_than_those_between(tmp_path):
+    run = write_run(tmp_path / "runs" / "a", SEED_A, overrides={"train.eval_episodes": 25,
+                                                                 "train.endpoint_eval_episodes": 50})
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    rows[-1]["eval/episodes"] = 50  # the endpoint evaluation, as the loop runs it
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    report, text = ogpo.report.build_report([tmp_path / "runs"], tmp_path / "out")
+    summary = report["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]
+    assert (summary["eval_episodes"], summary["final_episodes"]) == ([25], [50])
+    assert "| 8,000 | 25 (final 50) |" in text
+
+
 def test_report_gives_each_runs_wall_time(tmp_path):
     write_run(tmp_path / "runs" / "a", SEED_A, seed=0)
     write_run(tmp_path / "runs" / "b", SEED_B, seed=1)
