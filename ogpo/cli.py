@@ -314,7 +314,8 @@ def add_demo(sub, argv: list[str]) -> None:
 def cmd_report(args) -> dict:
     from ogpo.report import build_report
 
-    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric)
+    report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric,
+                                args.keep_records)
     print(text, end="")
     return report
 
@@ -329,6 +330,9 @@ def add_report(sub, argv: list[str]) -> None:
     p.add_argument("--max-env-steps", type=int, help="only evaluations up to this env step (runs of different lengths)")
     p.add_argument("--metric", default="eval", choices=("eval", "eval_acting"),
                    help="evaluation to report: eval (train.eval_policy's ODE) or eval_acting (the rollout acting rule)")
+    p.add_argument("--keep-records", action="store_true",
+                   help="also copy what the report reads of each run (configs, metrics, no checkpoints) into OUT/runs, "
+                        "so `ogpo report OUT/runs` rebuilds it once the run directories are gone")
     p.set_defaults(func=cmd_report)
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -319,6 +320,28 @@ def last_q_vs_mc(runs: list[Run], max_env_steps: int | None) -> tuple[list[float
     return q, mc, per_run
 
 
+RECORDS_DIR = "runs"
+RECORD_FILES = ("config.json", "metrics.jsonl", "sweep.json", "provenance.json")
+"""What a report reads of a run directory, with the Q-vs-Monte-Carlo file of its last evaluation."""
+
+
+def keep_records(runs: list[Run], root: Path, dest: Path, max_env_steps: int | None) -> None:
+    """Copy what the report reads of each run (no checkpoints) into `dest`, under `root`'s name and the run's path
+    below it, so the report can be rebuilt from `dest` alone once the run directories are gone."""
+    for run in runs:
+        target = dest / root.name / run.path.relative_to(root)
+        if target.resolve() == run.path.resolve():
+            continue  # a report rebuilt from its own records
+        target.mkdir(parents=True, exist_ok=True)
+        for name in RECORD_FILES:
+            if (run.path / name).exists():
+                shutil.copy2(run.path / name, target / name)
+        evals = [e for e in read_q_vs_mc(run.path) if max_env_steps is None or e["env_steps"] <= max_env_steps]
+        if evals:
+            (target / "q_vs_mc").mkdir(exist_ok=True)
+            shutil.copy2(run.path / "q_vs_mc" / f"{evals[-1]['env_steps']}.json", target / "q_vs_mc")
+
+
 def legend_labels(labels: list[str]) -> list[str]:
     """The labels without the words all of them share (e.g. `--label-by` values that do not vary), so a legend
     of long labels shows what tells its lines apart."""
@@ -431,9 +454,10 @@ def markdown(report: dict) -> str:
 
 def build_report(paths: list[Path | str], out: Path | str = "report", title: str | None = None,
                  label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
-                 metric: str = "eval") -> tuple[dict, str]:
-    """Find the runs under `paths` and write <task>.png, <task>-q_vs_mc.png, report.md and report.json into `out`;
-    returns the report and its markdown."""
+                 metric: str = "eval", records: bool = False) -> tuple[dict, str]:
+    """Find the runs under `paths` and write <task>.png, <task>-q_vs_mc.png, report.md and report.json into `out`
+    (with `records`, also each run's record files under `out/runs`: `keep_records`); returns the report and its
+    markdown."""
     groups = group_runs(find_runs(paths, tuple(label_by), max_env_steps, metric))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -443,6 +467,8 @@ def build_report(paths: list[Path | str], out: Path | str = "report", title: str
     root = Path(os.path.commonpath([run.path for run in every])) if len(every) > 1 else every[0].path.parent
     report["runs_root"] = root.name  # runs are named relative to it
     report["provenance"] = report_provenance(every, root)
+    if records:
+        keep_records(every, root, out / RECORDS_DIR, max_env_steps)
     for task, labels in groups.items():
         summaries = {label: summarize(runs, root) for label, runs in labels.items()}
         plot = plot_task(task, summaries, out / f"{task}.png", title)

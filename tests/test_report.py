@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -230,6 +231,27 @@ def test_report_pools_the_last_q_vs_mc_evaluation_and_reads_the_chosen_metric(tm
     acting, _ = build_report([tmp_path], tmp_path / "acting", metric="eval_acting")
     assert acting["tasks"]["toy-pointmaze"]["labels"]["ogpo+"]["final"]["mean"] == 1.0
     assert "steps to 95%" in text
+
+
+def test_kept_records_rebuild_the_report_once_the_run_directories_are_gone(tmp_path):
+    from ogpo.train.rundir import write_q_vs_mc
+
+    for seed, evals in ((0, SEED_A), (1, SEED_B)):
+        run = write_run(tmp_path / "sweep" / "toy" / f"seed{seed}", evals, seed=seed, sweep="ogpo+", commits=["abc"])
+        write_q_vs_mc(run, 0, [(0.0, -5.0), (1.0, -4.0)])
+        write_q_vs_mc(run, int(evals[-1][0]), [(mc + seed, mc) for mc in (-3.0, -2.0, -1.0)])
+        (run / "checkpoints").mkdir()
+        (run / "checkpoints" / "model.safetensors").write_bytes(b"weights")
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "sweep"), "--out", str(out), "--keep-records"]) == 0
+    first = json.loads((out / "report.json").read_text())
+    kept = sorted(str(p.relative_to(out / "runs")) for p in (out / "runs").rglob("*") if p.is_file())
+    assert kept == [f"toy/seed{s}/{name}" for s in (0, 1) for name in
+                    ("config.json", "metrics.jsonl", "provenance.json", f"q_vs_mc/{8003 if s == 0 else 8000}.json",
+                     "sweep.json")]  # the last Q-vs-MC evaluation only, and no checkpoints
+    shutil.rmtree(tmp_path / "sweep")
+    assert main(["report", str(out / "runs"), "--out", str(out), "--keep-records"]) == 0
+    assert json.loads((out / "report.json").read_text()) == first
 
 
 def test_legend_labels_keep_only_the_words_that_differ():
