@@ -199,8 +199,11 @@ def cmd_eval(args) -> dict:
 
     from ogpo.video import VideoRequest, prepare_rendering
 
+    from ogpo.sweep import parse_assignments
+
     rule = args.mode == "acting"
-    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device, rule=rule)
+    overrides = parse_assignments(args.set or [], "--set")
+    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device, rule=rule, overrides=overrides)
     task = task_from_metadata(meta["task"])
     video = None
     if args.video:
@@ -216,7 +219,7 @@ def cmd_eval(args) -> dict:
                           video=video)
     out = {"task": task.name, "checkpoint": meta["checkpoint_path"], "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
-           "return": result["eval/return"], "length": result["eval/length"],
+           "return": result["eval/return"], "length": result["eval/length"], **({"overrides": overrides} if overrides else {}),
            **({"videos": [str(path) for path in video.written]} if video else {})}
     print(json.dumps(out))
     return out
@@ -243,6 +246,9 @@ def add_eval(sub, argv: list[str]) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own choice)")
     p.add_argument("--video", metavar="DIR", help="write MP4s of the first episodes here (offscreen rendering)")
     p.add_argument("--video-episodes", type=int, default=4, help="episodes to film with --video")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="change how the checkpoint acts, not its networks (repeatable), e.g. qc.best_of_n=1 for QC's "
+                        "acting rule with one candidate")
     p.set_defaults(func=cmd_eval)
 
 

@@ -223,6 +223,29 @@ def test_eval_reproduces_the_runs_final_evaluation_of_each_rule(runs, capsys, mo
         final[f"{metric}/{k}"] for k in ("success_rate", "episodes", "return", "length"))
 
 
+def test_eval_set_changes_how_a_checkpoint_acts_and_refuses_a_new_network_shape(runs, capsys):
+    from ogpo.train.evaluate import load_acting_policy
+
+    algo, _, _ = load_acting_policy(runs / "ft", rule=True, overrides={"actor.act_best_of_n": 3})
+    default, _, _ = load_acting_policy(runs / "ft", rule=True)
+    assert algo.cfg.actor.act_best_of_n == 3 and default.cfg.actor.act_best_of_n not in (1, 3)
+    obs = torch.zeros(2, 4)
+    scored = []  # how many candidates the acting rule ranks per state
+    real_score = ogpo.algos.base.score_candidates
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(ogpo.algos.base, "score_candidates",
+                   lambda critic, o, candidates, *a, **k: scored.append(candidates.shape[1]) or real_score(
+                       critic, o, candidates, *a, **k))
+        algo.act(obs)
+    assert scored == [3]
+    assert main(["eval", "--checkpoint", str(runs / "ft"), "--mode", "acting", "--episodes", "2", "--envs", "2",
+                 "--set", "actor.act_best_of_n=3"]) == 0
+    assert json.loads(capsys.readouterr().out)["overrides"] == {"actor.act_best_of_n": "3"}
+    assert main(["eval", "--checkpoint", str(runs / "ft"), "--episodes", "2", "--set", "policy.hidden_dim=8"]) == 2
+    err = capsys.readouterr().err
+    assert "no longer fits after the overrides" in err and "policy.hidden_dim" in err
+
+
 def test_eval_acting_refuses_a_bc_checkpoint(runs, capsys):
     assert main(["eval", "--checkpoint", str(runs / "bc"), "--mode", "acting", "--episodes", "2"]) == 2
     assert "has no acting rule" in capsys.readouterr().err

@@ -9,7 +9,7 @@ score (tasks that report `info["score"]`) = the mean over episodes of each episo
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -18,7 +18,7 @@ from torch import Tensor
 from ogpo import OGPOError
 from ogpo.algos.base import Method, make_algorithm
 from ogpo.buffers import with_success_bonus
-from ogpo.config import RunConfig
+from ogpo.config import RunConfig, apply_overrides
 from ogpo.encoders import frames_tensor
 from ogpo.envs.registry import Task, task_from_metadata
 from ogpo.envs.vector import VecEnv
@@ -149,12 +149,14 @@ def make_eval_envs(task: Task, episodes: int, num_envs: int, seed: int, workers:
     return VecEnv(task, max(1, min(num_envs, episodes)), seed, workers, fault_limit, fault_window, render)
 
 
-def load_acting_policy(path, device: torch.device | str = "cpu",
-                       rule: bool = False) -> tuple[Actor, Normalizer, dict]:
+def load_acting_policy(path, device: torch.device | str = "cpu", rule: bool = False,
+                       overrides: dict[str, Any] | None = None) -> tuple[Actor, Normalizer, dict]:
     """Rebuild the policy evaluation samples (the GCP of `train.eval_policy` after fine-tuning, or the method for
     those evaluated through it; the BC net after pretraining) from any checkpoint, with its normaliser and
     metadata; no extra flags needed. With `rule`, the whole method of a fine-tuning checkpoint, for
-    `evaluate_acting_rule` (a BC checkpoint has no acting rule: OGPOError)."""
+    `evaluate_acting_rule` (a BC checkpoint has no acting rule: OGPOError). `overrides` change how it acts, not
+    its networks (e.g. `{"qc.best_of_n": 1}`: QC's acting rule with one candidate); one that changes a network's
+    shape is an OGPOError."""
     meta, _ = load_checkpoint(path, groups=())
     acting = meta.get("acting_policy", "policy")
     if rule:
@@ -162,7 +164,7 @@ def load_acting_policy(path, device: torch.device | str = "cpu",
             raise OGPOError(f"{path} is a {meta.get('kind', 'BC')} checkpoint: it has no acting rule (that is a "
                             "fine-tuning method's); evaluate its policy with --mode ode or sde")
         acting = "algorithm"
-    cfg = RunConfig.from_dict(meta["config"])
+    cfg = apply_overrides(RunConfig.from_dict(meta["config"]), overrides or {})
     algo = None
     task = task_from_metadata(meta["task"])
     if (task.obs_dim, task.act_dim) != (meta["task"]["obs_dim"], meta["task"]["act_dim"]):
@@ -176,6 +178,12 @@ def load_acting_policy(path, device: torch.device | str = "cpu",
     modules = algo.modules() if algo is not None else {acting: policy}
     meta, states = load_intact(path, lambda _: tuple(modules))  # the newest checkpoint whose networks are intact
     for name, module in modules.items():
-        module.load_state_dict(states[name])
+        try:
+            module.load_state_dict(states[name])
+        except RuntimeError as err:
+            if not overrides:
+                raise
+            raise OGPOError(f"{path}: its {name} network no longer fits after the overrides {overrides}: they may "
+                            f"change how it acts, not a network's shape ({str(err).splitlines()[-1].strip()})") from err
         module.eval()
     return (algo if algo is not None else policy), normalizer, meta
