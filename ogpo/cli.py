@@ -197,9 +197,8 @@ def cmd_eval(args) -> dict:
     from ogpo.envs.registry import task_from_metadata
     from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
 
-    from ogpo.video import VideoRequest, prepare_rendering
-
     from ogpo.sweep import parse_assignments
+    from ogpo.video import VideoRequest, prepare_rendering
 
     rule = args.mode == "acting"
     overrides = parse_assignments(args.set or [], "--set")
@@ -219,7 +218,8 @@ def cmd_eval(args) -> dict:
                           video=video)
     out = {"task": task.name, "checkpoint": meta["checkpoint_path"], "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
-           "return": result["eval/return"], "length": result["eval/length"], **({"overrides": overrides} if overrides else {}),
+           "return": result["eval/return"], "length": result["eval/length"],
+           **({"overrides": overrides} if overrides else {}),
            **({"videos": [str(path) for path in video.written]} if video else {})}
     print(json.dumps(out))
     return out
