@@ -195,9 +195,8 @@ def cmd_eval(args) -> dict:
     import torch
 
     from ogpo.envs.registry import task_from_metadata
-    from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
-
     from ogpo.sweep import parse_assignments
+    from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
     from ogpo.video import VideoRequest, prepare_rendering
 
     rule = args.mode == "acting"
