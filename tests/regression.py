@@ -5,9 +5,15 @@ of OGPO+ on cube-single, recorded from the code before a refactor and compared a
     python tests/regression.py                                # rewrite tests/fixtures/regression.json from the current code
     python tests/regression.py --add toy-pointmaze/ogpo+rank  # add one new run's entry, the others as they are
 
+    python tests/regression.py --platform                     # record this CPU's rows of the platform-bound runs
+
 Rows keep every logged number except wall-clock ones (`time_s`, `time/*`). Bit for bit on the machine and torch
 build that recorded the fixture (its `platform` entry); elsewhere CPU kernels may round differently, so the
-comparison there allows a relative 1e-3 (`tests/test_regression.py`).
+comparison there allows a relative 1e-3 (`tests/test_regression.py`). Through cube-single's 1,000 updates of the
+cpu preset's networks that rounding compounds past any tolerance (a Q-vs-return correlation near zero changes
+sign between an Intel and an AMD CPU), so those runs (`PLATFORM_BOUND`) are compared only on a platform the fixture
+has rows of: its own, or one of `platforms`, recorded there with `--platform` by code that reproduces the
+fixture's other runs.
 """
 from __future__ import annotations
 
@@ -37,6 +43,8 @@ CUBE = {"train.env_steps": 1500, "train.warmup_env_steps": 500, "train.eval_ever
         "pretrain.eval_episodes": 4, "pretrain.clip_threshold": 0.0}
 """OGPO+ on cube-single at the cpu preset's networks (3x256, 5 critics, 64 states x 8 chains), 1,000 updates'
 worth of env steps."""
+PLATFORM_BOUND = ("cube-single/ogpo+",)
+"""Runs whose rows depend on the CPU's rounding beyond a tolerance: compared only where recorded."""
 
 
 def comparable(rows: list[dict]) -> list[dict]:
@@ -104,6 +112,17 @@ def add_run(name: str, root: Path) -> None:
     FIXTURE.write_text(dump(fixture))
 
 
+def add_platform(root: Path) -> None:
+    """Record the platform-bound runs on this CPU into the fixture's `platforms`. Only from code whose behaviour
+    the fixture records: `tests/test_regression.py` passing here on the other runs says so."""
+    fixture = json.loads(FIXTURE.read_text())
+    here = platform_id()
+    if here == fixture["platform"] or any(p["platform"] == here for p in fixture.get("platforms", [])):
+        raise SystemExit(f"{FIXTURE} already has rows of {here}")
+    fixture.setdefault("platforms", []).append({"platform": here, "runs": record(root, list(PLATFORM_BOUND))})
+    FIXTURE.write_text(dump(fixture))
+
+
 def platform_id() -> dict:
     import torch
 
@@ -128,9 +147,13 @@ if __name__ == "__main__":
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--add", metavar="TASK/METHOD", help="record this run alone and add it to the fixture")
+    parser.add_argument("--platform", action="store_true",
+                        help="record this CPU's rows of the platform-bound runs (PLATFORM_BOUND) into the fixture")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        if args.add:
+        if args.platform:
+            add_platform(Path(tmp))
+        elif args.add:
             add_run(args.add, Path(tmp))
         else:
             FIXTURE.parent.mkdir(exist_ok=True)
