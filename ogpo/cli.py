@@ -419,13 +419,17 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser(argv).parse_args(argv)
     args.argv = argv
+    from ogpo.utils import interrupt_on_sigterm
+
+    interrupt_on_sigterm()
     try:
         args.func(args)
     except Interrupted as err:
         print(f"ogpo: {err}", file=sys.stderr)
         return Interrupted.EXIT_CODE
     except KeyboardInterrupt as err:  # a second SIGINT / SIGTERM: no checkpoint was written for this stop
-        print(f"ogpo: interrupted ({err or 'KeyboardInterrupt'}); resume from the run's last checkpoint", file=sys.stderr)
+        print(f"ogpo: interrupted ({err or 'KeyboardInterrupt'}) before this stop could write a checkpoint; a resume "
+              f"continues from the run's last checkpoint, if it has one", file=sys.stderr)
         return 130
     except OGPOError as err:
         print(f"ogpo: error: {err}", file=sys.stderr)

@@ -48,6 +48,17 @@ def set_rng_state(tensors: dict, meta: dict) -> None:
     random.setstate((version, tuple(internal), gauss))
 
 
+def interrupt_on_sigterm() -> None:
+    """Make SIGTERM unwind like Ctrl-C (KeyboardInterrupt) where no `StopSignals` loop is polling for it, so a
+    stop during set-up or an evaluation still closes env workers and files instead of killing the process."""
+
+    def interrupt(signum, frame) -> None:
+        raise KeyboardInterrupt("SIGTERM")
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, interrupt)
+
+
 class StopSignals:
     """SIGTERM and SIGINT (cluster preemption, `ray cancel`, Ctrl-C) ask a long loop to stop at its next safe
     point: the first sets `requested` to the signal's name, which the loop polls; a second raises

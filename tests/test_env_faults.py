@@ -169,6 +169,27 @@ def test_training_and_evaluation_go_on_through_faults(monkeypatch, tmp_path):
     assert all(r["eval/episodes"] == 8 and r["eval/env_faults"] == 1 for r in evals)
 
 
+def test_an_evaluation_episode_a_fault_ends_at_a_chunks_first_step_gives_no_q_vs_mc_pairs(monkeypatch):
+    """The Q-vs-Monte-Carlo probe scores a chunk before it runs; a fault at that chunk's first step ends the episode
+    with no step after the decision. A cut episode's returns are not the policy's: its decisions are dropped, the
+    other episodes' kept."""
+    from ogpo.config import build_config
+    from ogpo.normalization import Normalizer
+    from ogpo.policies import make_policy
+    from ogpo.train.evaluate import ValueProbe
+
+    task = faulty_task()
+    cfg = build_config("cpu", task="toy-pointmaze", overrides={"policy.hidden_dim": 16, "policy.num_layers": 1})
+    policy = make_policy(task.obs_dim, task.act_dim, cfg.policy)
+    norm = Normalizer(np.zeros(task.obs_dim, np.float32), np.ones(task.obs_dim, np.float32), -np.ones(2, np.float32),
+                      np.ones(2, np.float32))
+    monkeypatch.setenv(FAULTS_VAR, f"raise@{episode_seed(0, 1, 0)}@{2 * policy.horizon}")  # env 1's third chunk
+    probe = ValueProbe(lambda obs, chunks, frames: torch.zeros(len(obs)), gamma=0.9)
+    result = evaluate(task, policy, norm, 3, 3, seed=0, probe=probe)
+    assert result["eval/env_faults"] == 1 and result["eval/episodes"] == 3
+    assert len(probe.pairs) == 2 * -(-task.max_episode_steps // policy.horizon)  # the two whole episodes' chunks
+
+
 def test_a_mujoco_instability_in_robosuite_is_a_fault_not_a_silent_reset(tmp_path, monkeypatch):
     # MuJoCo answers a huge velocity by resetting the simulation with a warning, and robosuite goes on; the env
     # turns that into a fault, so the episode ends instead of continuing from the reset state.

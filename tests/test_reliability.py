@@ -278,6 +278,41 @@ def test_sigkill_anywhere_then_resume_equals_the_uninterrupted_run(bc, tmp_path)
     assert not [p for p in (tmp_path / "in-save" / "checkpoints").iterdir() if p.name.startswith(".tmp")]
 
 
+def test_ctrl_c_to_the_whole_process_group_with_env_workers_checkpoints_and_a_sigterm_before_the_loop_exits_cleanly(
+        bc, tmp_path):
+    """A terminal's Ctrl-C reaches every process of the group, env workers included: they leave stopping to the
+    learner, which drains them to episode boundaries and checkpoints. A SIGTERM before the loop (while the BC start
+    is evaluated) stops at once, with no worker tracebacks."""
+    cfg, bc_path = bc
+    settings = {**RELIABLE, "train.env_steps": 100_000, "train.threads": 1, "train.compile": "none",
+                "train.env_workers": 2}
+    flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
+
+    def start(run: Path) -> subprocess.Popen:
+        return subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
+                                 str(run), "--algo", "ogpo+", *flags], stderr=subprocess.PIPE, text=True,
+                                start_new_session=True)
+
+    run = tmp_path / "run"
+    proc = start(run)
+    deadline = time.time() + 120
+    while not (run / "checkpoints" / "latest").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 75 and "stopped by SIGINT" in err and "Traceback" not in err, err[-3000:]
+    meta, _ = load_checkpoint(run)
+    assert not meta["loop"]["complete"]
+
+    early = tmp_path / "early"
+    proc = start(early)
+    while not (early / "metrics.jsonl").exists() and time.time() < deadline + 120:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode != 0 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err[-3000:]
+
+
 # --------------------------------------------------------------------------------------------------------------
 # Pretraining stops gracefully too, and its resume equals the uninterrupted run
 

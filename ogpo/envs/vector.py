@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import multiprocessing
 import os
+import signal
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable
@@ -164,6 +165,10 @@ def _worker_main(connection, make_env: Callable, num_envs: int) -> None:
     # Workers stay single-threaded: they share the machine's cores with each other and with the learner.
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ[var] = "1"
+    # A terminal's Ctrl-C reaches the whole process group: the learner decides when to stop, and needs its workers
+    # to step every env to an episode boundary before its checkpoint. (SIGTERM stays fatal: multiprocessing ends
+    # daemon workers with it at exit.)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         envs = [make_env() for _ in range(num_envs)]
         connection.send(("ready", None))
@@ -171,7 +176,10 @@ def _worker_main(connection, make_env: Callable, num_envs: int) -> None:
         connection.send(("error", repr(error)))
         return
     while True:
-        commands = connection.recv()
+        try:
+            commands = connection.recv()
+        except (EOFError, ConnectionError):  # the learner is gone (killed): nothing left to report to
+            break
         if commands is None:
             break
         try:

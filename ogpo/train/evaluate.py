@@ -47,7 +47,7 @@ class ValueProbe:
     gamma: float
     success_bonus: float = 0.0
     pairs: list[tuple[float, float]] = field(default_factory=list)
-    """(Q, Monte-Carlo return) of every decision point of the evaluation's episodes."""
+    """(Q, Monte-Carlo return) of every decision point of the evaluation's episodes that no simulator fault cut short."""
 
     def summary(self) -> dict[str, float]:
         q, mc = np.asarray(self.pairs, dtype=np.float64).reshape(-1, 2).T
@@ -104,8 +104,9 @@ def evaluate(task: Task, policy: Actor, normalizer: Normalizer, episodes: int, n
             rewards[env] += shaped[chunk.stepped[:, env], env].tolist()
         for record in chunk.finished:
             env = record.env_index
-            returns = discounted_returns_to_go(np.asarray(rewards[env]), probe.gamma)
-            probe.pairs += [(q, float(returns[start])) for q, start in decisions[env]]
+            if record.fault is None:  # a fault cut the episode short: its returns are not the policy's
+                returns = discounted_returns_to_go(np.asarray(rewards[env]), probe.gamma)
+                probe.pairs += [(q, float(returns[start])) for q, start in decisions[env]]
             decisions[env], rewards[env] = [], []
     envs.film_episodes = 0
     if owned:
