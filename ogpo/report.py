@@ -337,8 +337,9 @@ def keep_records(runs: list[Run], root: Path, dest: Path, max_env_steps: int | N
             if (run.path / name).exists():
                 shutil.copy2(run.path / name, target / name)
         evals = [e for e in read_q_vs_mc(run.path) if max_env_steps is None or e["env_steps"] <= max_env_steps]
+        shutil.rmtree(target / "q_vs_mc", ignore_errors=True)  # an interim report's kept evaluation is stale
         if evals:
-            (target / "q_vs_mc").mkdir(exist_ok=True)
+            (target / "q_vs_mc").mkdir()
             shutil.copy2(run.path / "q_vs_mc" / f"{evals[-1]['env_steps']}.json", target / "q_vs_mc")
 
 

@@ -186,3 +186,18 @@ def test_the_public_names_are_listed_and_each_says_what_it_takes_and_returns():
         arguments = inspect.signature(value.__init__ if inspect.isclass(value) else value).parameters
         undocumented = [a for a in arguments if a != "self" and f"`{a}`" not in doc]
         assert not undocumented, f"{name}'s docstring does not name its arguments {undocumented}"
+
+
+def test_a_committed_reports_run_records_are_not_git_ignored():
+    """`ogpo report --keep-records` writes OUT/runs/...; under docs/results they must reach the repository, or
+    the report cannot be rebuilt once its machine is gone."""
+    import shutil
+    import subprocess
+
+    from ogpo.report import RECORDS_DIR
+
+    if shutil.which("git") is None or not (ROOT / ".git").exists():
+        pytest.skip("not a git checkout")
+    record = f"docs/results/some-report/{RECORDS_DIR}/lift/ogpo+/seed0/metrics.jsonl"
+    ignored = subprocess.run(["git", "check-ignore", "-q", record], cwd=ROOT)
+    assert ignored.returncode == 1, f"{record} is git-ignored: see .gitignore"

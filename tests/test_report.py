@@ -243,6 +243,9 @@ def test_kept_records_rebuild_the_report_once_the_run_directories_are_gone(tmp_p
         (run / "checkpoints").mkdir()
         (run / "checkpoints" / "model.safetensors").write_bytes(b"weights")
     out = tmp_path / "report"
+    interim = out / "runs" / "toy" / "seed0" / "q_vs_mc"  # an interim report kept an earlier evaluation
+    interim.mkdir(parents=True)
+    (interim / "4000.json").write_text("[]")
     assert main(["report", str(tmp_path / "sweep"), "--out", str(out), "--keep-records"]) == 0
     first = json.loads((out / "report.json").read_text())
     kept = sorted(str(p.relative_to(out / "runs")) for p in (out / "runs").rglob("*") if p.is_file())
