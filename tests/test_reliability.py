@@ -288,9 +288,9 @@ def test_ctrl_c_to_the_whole_process_group_with_env_workers_checkpoints_and_a_si
                 "train.env_workers": 2}
     flags = [f"--{k}={v}" for k, v in settings.items() if not k.startswith("pretrain.")]
 
-    def start(run: Path) -> subprocess.Popen:
+    def start(run: Path, *extra: str) -> subprocess.Popen:
         return subprocess.Popen([sys.executable, "-m", "ogpo.cli", "finetune", "--policy", str(bc_path), "--run-dir",
-                                 str(run), "--algo", "ogpo+", *flags], stderr=subprocess.PIPE, text=True,
+                                 str(run), "--algo", "ogpo+", *flags, *extra], stderr=subprocess.PIPE, text=True,
                                 start_new_session=True)
 
     run = tmp_path / "run"
@@ -305,12 +305,14 @@ def test_ctrl_c_to_the_whole_process_group_with_env_workers_checkpoints_and_a_si
     assert not meta["loop"]["complete"]
 
     early = tmp_path / "early"
-    proc = start(early)
-    while not (early / "metrics.jsonl").exists() and time.time() < deadline + 120:
+    proc = start(early, "--train.endpoint_eval_episodes=100000")  # a start evaluation that outlasts the wait
+    while not (early / "config.json").exists() and time.time() < deadline + 120:
         time.sleep(0.05)
+    time.sleep(2)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=120)
-    assert proc.returncode != 0 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err[-3000:]
+    assert proc.returncode == 130 and "interrupted (SIGTERM)" in err and "Traceback" not in err, err[-3000:]
+    assert not (early / "checkpoints").exists()
 
 
 # --------------------------------------------------------------------------------------------------------------
