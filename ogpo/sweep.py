@@ -559,7 +559,9 @@ def bc_line(result: BCResult) -> str:
     if result.error is not None:
         return f"{result.task} bc: {'interrupted' if result.interrupted else 'failed'} ({result.error})"
     s = result.summary
-    return f"{result.task} bc: finished (success {s['bc_success']:.3f} after {s['bc_steps']} BC steps) -> {result.path}"
+    warning = f"\n  warning: {s['warning']}" if "warning" in s else ""
+    return (f"{result.task} bc: finished (success {s['bc_success']:.3f} after {s['bc_steps']} BC steps) -> "
+            f"{result.path}{warning}")
 
 
 def plan_lines(plan: Plan) -> list[str]:

@@ -15,7 +15,7 @@ from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_reward
 from ogpo.train.checkpoint import load_checkpoint
 from ogpo.train.evaluate import evaluate, load_acting_policy
-from ogpo.sweep import bc_finished
+from ogpo.sweep import BCResult, bc_finished, bc_line
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import CONFIRM_SEED_OFFSET, pretrain
 from ogpo.train.rundir import SUCCESS_CURVES, RunDir, success_curves
@@ -93,6 +93,24 @@ def test_clip_bc_rolls_back_when_success_overshoots_the_ceiling(tmp_path):
         assert 0.55 <= summary["bc_success"] <= 0.65
     meta, _ = load_checkpoint(tmp_path)
     assert meta["bc_success"] == summary["bc_success"] and meta["bc_steps"] == summary["bc_steps"]
+
+
+def test_clip_bc_short_of_its_threshold_warns_with_the_best_check_and_the_fix(tmp_path):
+    overrides = {**POINTMAZE_SMALL, "pretrain.max_steps": 200, "pretrain.eval_every": 100,
+                 "pretrain.clip_threshold": 1.0}  # out of reach in 200 BC steps
+    cfg = build_config("cpu", task="toy-pointmaze", overrides=overrides)
+    summary = pretrain(cfg, tmp_path, get_task("toy-pointmaze").expert(20, 0), progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    checks = [(r["bc_step"], r["eval/success_rate"]) for r in rows]
+    best_step, best = max(checks, key=lambda check: check[1])
+    assert not summary["clipped"] and best < 1.0 and summary["bc_steps"] == 200
+    warning = summary["warning"]
+    assert "never reached its 1.0 threshold in 200 BC steps" in warning
+    assert f"best check {best:.2f} at BC step {best_step:.0f}, last {checks[-1][1]:.2f}" in warning
+    assert "--pretrain.max_steps" in warning and "--pretrain.num_demos" in warning
+    meta, _ = load_checkpoint(tmp_path)
+    assert meta["warning"] == warning  # a sweep reusing the start still knows it
+    assert warning in bc_line(BCResult("toy-pointmaze", tmp_path, summary=summary))
 
 
 @pytest.mark.parametrize("accept", [False, True])

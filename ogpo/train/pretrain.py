@@ -210,6 +210,17 @@ class ClipBC:
             envs.close()
 
 
+def short_of_threshold(task_name: str, p, rows: list[dict]) -> str:
+    """What a clip-BC run that ran out of BC steps below its threshold hands over, and how to reach the threshold."""
+    checks = [(row["bc_step"], row["eval/success_rate"]) for row in rows
+              if row.get("phase") == "pretrain" and "eval/success_rate" in row]
+    best_step, best = max(checks, key=lambda check: check[1])
+    return (f"clip-BC on {task_name} never reached its {p.clip_threshold} threshold in {p.max_steps} BC steps "
+            f"(best check {best:.2f} at BC step {best_step:.0f}, last {checks[-1][1]:.2f}): the start is the last "
+            "network, weaker than a clipped one. More BC steps (--pretrain.max_steps) or demonstrations "
+            "(--pretrain.num_demos) may reach it")
+
+
 def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progress: bool = True,
              resume: bool = False, demo_file: str | None = None, demo_filter: str | None = None) -> dict:
     """Returns a summary with the checkpoint path, BC steps and the last evaluated success. `resume` continues a
@@ -257,6 +268,10 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
                     break
             if bc.progress.summary["clipped"] and p.confirm_episodes > 0:
                 bc.confirm()
+            if bc.clip and not bc.progress.summary["clipped"]:
+                bc.progress.summary["warning"] = short_of_threshold(task.name, p, run.rows())
+                if progress:
+                    tqdm.write(f"ogpo: warning: {bc.progress.summary['warning']}")
             # The start as handed over: its network and the whole summary (a sweep reads `finished`).
             save_checkpoint(run.checkpoints, "bc", {"policy": bc.policy.state_dict()},
                             {**meta, **bc.progress.summary, "finished": True})
@@ -269,4 +284,4 @@ def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progre
     return {**bc.progress.summary, "checkpoint": str(run.checkpoints / "bc")}
 
 
-__all__ = ["pretrain"]
+__all__ = ["pretrain", "short_of_threshold"]
