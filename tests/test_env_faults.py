@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -123,6 +124,39 @@ def test_a_worker_killed_mid_chunk_is_restarted_and_ends_the_episodes_it_held(mo
     assert all("env worker process" in r.fault and not r.success for r in died)
     assert len(records) == 6 and vec.faults == len(died)  # every env still ran its 2 episodes
     vec.close()
+
+
+def slow_pointmaze(slow: str) -> PointMazeEnv:
+    """A toy env that takes a second to build (`slow` "start") or to reset ("command")."""
+    if slow == "start":
+        time.sleep(1.0)
+    env = PointMazeEnv()
+    if slow == "command":
+        reset = env.reset
+        env.reset = lambda **kwargs: (time.sleep(1.0), reset(**kwargs))[1]
+    return env
+
+
+@pytest.mark.parametrize("slow", ["start", "command"])
+def test_a_worker_whose_learner_is_gone_exits_without_a_traceback(slow):
+    """A learner stopped (SIGTERM between two runs of a sweep) while its worker builds the envs, or killed while the
+    worker runs a command, leaves a closed pipe: the worker returns (exit code 0) instead of raising on it."""
+    import multiprocessing
+    from functools import partial
+
+    from ogpo.envs.vector import _worker_main
+
+    context = multiprocessing.get_context("spawn")
+    learner, worker = context.Pipe()
+    process = context.Process(target=_worker_main, args=(worker, partial(slow_pointmaze, slow), 1), daemon=True)
+    process.start()
+    worker.close()
+    if slow == "command":
+        assert learner.recv() == ("ready", None)
+        learner.send({0: ("reset", 0, False)})
+    learner.close()  # the learner is gone before the worker's next reply
+    process.join(timeout=120)
+    assert process.exitcode == 0
 
 
 def test_too_many_faults_in_the_window_stop_with_a_clear_error(monkeypatch):

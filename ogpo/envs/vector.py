@@ -171,23 +171,35 @@ def _worker_main(connection, make_env: Callable, num_envs: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         envs = [make_env() for _ in range(num_envs)]
-        connection.send(("ready", None))
     except Exception as error:  # noqa: BLE001  (reported to the parent, which raises it with context)
-        connection.send(("error", repr(error)))
+        _reply(connection, ("error", repr(error)))
         return
-    while True:
-        try:
-            commands = connection.recv()
-        except (EOFError, ConnectionError):  # the learner is gone (killed): nothing left to report to
-            break
-        if commands is None:
-            break
-        try:
-            connection.send(("ok", _run_commands(envs, make_env, commands)))
-        except Exception as error:  # noqa: BLE001  (ogpo's own errors: raised again in the parent)
-            connection.send(("error", repr(error)))
+    if _reply(connection, ("ready", None)):
+        while True:
+            try:
+                commands = connection.recv()
+            except (EOFError, ConnectionError):  # the learner is gone
+                break
+            if commands is None:
+                break
+            try:
+                reply = ("ok", _run_commands(envs, make_env, commands))
+            except Exception as error:  # noqa: BLE001  (ogpo's own errors: raised again in the parent)
+                reply = ("error", repr(error))
+            if not _reply(connection, reply):
+                break
     for env in envs:
         env.close()
+
+
+def _reply(connection, message: tuple) -> bool:
+    """Send `message` to the learner; False if it is gone (killed, or stopped while this worker was starting), which
+    leaves nothing to report to: the worker then exits without a traceback."""
+    try:
+        connection.send(message)
+    except (ConnectionError, EOFError):
+        return False
+    return True
 
 
 class _WorkerEnvs:
