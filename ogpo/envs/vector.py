@@ -174,20 +174,19 @@ def _worker_main(connection, make_env: Callable, num_envs: int) -> None:
     except Exception as error:  # noqa: BLE001  (reported to the parent, which raises it with context)
         _reply(connection, ("error", repr(error)))
         return
-    if _reply(connection, ("ready", None)):
-        while True:
-            try:
-                commands = connection.recv()
-            except (EOFError, ConnectionError):  # the learner is gone
-                break
-            if commands is None:
-                break
-            try:
-                reply = ("ok", _run_commands(envs, make_env, commands))
-            except Exception as error:  # noqa: BLE001  (ogpo's own errors: raised again in the parent)
-                reply = ("error", repr(error))
-            if not _reply(connection, reply):
-                break
+    running = _reply(connection, ("ready", None))
+    while running:
+        try:
+            commands = connection.recv()
+        except (EOFError, ConnectionError):  # the learner is gone
+            break
+        if commands is None:
+            break
+        try:
+            reply = ("ok", _run_commands(envs, make_env, commands))
+        except Exception as error:  # noqa: BLE001  (ogpo's own errors: raised again in the parent)
+            reply = ("error", repr(error))
+        running = _reply(connection, reply)
     for env in envs:
         env.close()
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from ogpo import Interrupted, OGPOError
 from ogpo.algos.base import check_finite
-from ogpo.config import RunConfig
+from ogpo.config import PretrainConfig, RunConfig
 from ogpo.data.demoset import DemoSet
 from ogpo.encoders import augment_frames
 from ogpo.envs.frames import demo_frames
@@ -210,7 +210,7 @@ class ClipBC:
             envs.close()
 
 
-def short_of_threshold(task_name: str, p, rows: list[dict]) -> str:
+def short_of_threshold(task_name: str, p: PretrainConfig, rows: list[dict]) -> str:
     """What a clip-BC run that ran out of BC steps below its threshold hands over, and how to reach the threshold."""
     checks = [(row["bc_step"], row["eval/success_rate"]) for row in rows
               if row.get("phase") == "pretrain" and "eval/success_rate" in row]
