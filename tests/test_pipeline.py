@@ -107,7 +107,7 @@ def test_clip_bc_short_of_its_threshold_warns_with_the_best_check_and_the_fix(tm
     warning = summary["warning"]
     assert "never reached its 1.0 threshold in 200 BC steps" in warning
     assert f"best check {best:.2f} at BC step {best_step:.0f}, last {checks[-1][1]:.2f}" in warning
-    assert "--pretrain.max_steps" in warning and "--pretrain.num_demos" in warning
+    assert all(f"--pretrain.{key}" in warning for key in ("max_steps", "num_demos", "lr"))
     meta, _ = load_checkpoint(tmp_path)
     assert meta["warning"] == warning  # a sweep reusing the start still knows it
     assert warning in bc_line(BCResult("toy-pointmaze", tmp_path, summary=summary))

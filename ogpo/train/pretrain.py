@@ -217,8 +217,8 @@ def short_of_threshold(task_name: str, p: PretrainConfig, rows: list[dict]) -> s
     best_step, best = max(checks, key=lambda check: check[1])
     return (f"clip-BC on {task_name} never reached its {p.clip_threshold} threshold in {p.max_steps} BC steps "
             f"(best check {best:.2f} at BC step {best_step:.0f}, last {checks[-1][1]:.2f}): the start is the last "
-            "network, weaker than a clipped one. More BC steps (--pretrain.max_steps) or demonstrations "
-            "(--pretrain.num_demos) may reach it")
+            "network, weaker than a clipped one. More BC steps (--pretrain.max_steps), demonstrations "
+            "(--pretrain.num_demos) or a higher BC learning rate (--pretrain.lr) may reach it")
 
 
 def pretrain(cfg: RunConfig | None, run_path: Path | str, demos: DemoSet, progress: bool = True,
