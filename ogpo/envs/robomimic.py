@@ -254,8 +254,13 @@ _DEEP = {"policy.num_layers": 5, "critic.num_layers": 5, "train.warmup_env_steps
 # +-0.2, and the start is the check that happened to read low among many near the jump (lift: a check of 0.40 read
 # 0.62 on 50 fresh episodes), so the start is confirmed on 50 fresh episodes before it is handed over.
 _CPU_BC_CHECKS = {"pretrain.eval_every": 500, "pretrain.eval_episodes": 25, "pretrain.confirm_episodes": 50}
+# Square's BC from scripted demonstrations plateaus near 0.25 at 100 demos and lr 1e-4 however long it trains
+# (60k steps); 300 demos at lr 3e-4 climb steadily to 0.40 by 30k and 0.48 by 60k (docs/results/robomimic/README.md),
+# so the cpu preset's 20k steps never clipped. The climb is gradual, so a check every 2500 steps lands in the band.
+_SQUARE_CPU_BC = {"pretrain.num_demos": 300, "pretrain.lr": 3e-4, "pretrain.max_steps": 80_000,
+                  "pretrain.eval_every": 2500}
 _TASK_DEFAULTS = {
-    "lift": {"cpu": {"pretrain.eval_every": 100}}, "can": {}, "square": {},
+    "lift": {"cpu": {"pretrain.eval_every": 100}}, "can": {}, "square": {"cpu": _SQUARE_CPU_BC},
     "tool_hang": {"paper": {**_LONG_HORIZON, **_DEEP}, "cpu": _LONG_HORIZON},
     "transport": {"paper": {**_LONG_HORIZON, **_DEEP, "pretrain.max_steps": 1_000_000, "train.env_steps": 3_000_000},
                   "cpu": _LONG_HORIZON},
