@@ -137,7 +137,8 @@ SCRIPT_SETTINGS = {
                                    "critic.lr": 4.5e-5},
     ("square", "cpu", "ogpo+"): {"actor.advantage": "conservative", "critic.lr": 3e-4, "pretrain.num_demos": 300,
                                  "pretrain.lr": 3e-4, "pretrain.max_steps": 80_000, "pretrain.eval_every": 2500},
-    ("square", "cpu", "qc"): {"pretrain.num_demos": 300, "pretrain.lr": 3e-4},  # every method's start, not OGPO's
+    # ogpo's own, not the script's: square's cpu clip-BC, the same start for every method
+    ("square", "cpu", "qc"): {"pretrain.num_demos": 300, "pretrain.lr": 3e-4},
     ("lift", "paper", "ogpo+"): {"actor.advantage": "vanilla", "policy.horizon": 4, "critic.discount": 0.99},
     ("kitchen-mixed", "paper", "ogpo+"): {"pretrain.clip_threshold": 0.0, "actor.advantage": "conservative",
                                           "actor.critic_on_success": False, "actor.bc_weight": 1.0},
