@@ -320,7 +320,7 @@ def cmd_report(args) -> dict:
     from ogpo.report import build_report
 
     report, text = build_report(args.runs, args.out, args.title, tuple(args.label_by), args.max_env_steps, args.metric,
-                                args.keep_records)
+                                args.keep_records, tuple(args.versus))
     print(text, end="")
     return report
 
@@ -338,6 +338,9 @@ def add_report(sub, argv: list[str]) -> None:
     p.add_argument("--keep-records", action="store_true",
                    help="also copy what the report reads of each run (configs, metrics, no checkpoints) into OUT/runs, "
                         "so `ogpo report OUT/runs` rebuilds it once the run directories are gone")
+    p.add_argument("--versus", nargs="+", default=[], metavar="LABEL",
+                   help="compare each LABEL with each other label of its task: final success and area under the "
+                        "curve, differences with Welch 95%% intervals and a verdict (holds / does not hold / not shown)")
     p.set_defaults(func=cmd_report)
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
+from scipy.integrate import trapezoid
 
 from ogpo import OGPOError
 from ogpo.config import RunConfig
@@ -63,6 +64,32 @@ def bootstrap_iqm_ci(values: np.ndarray, confidence: float = CONFIDENCE, reps: i
     tail = (1 - confidence) / 2 * 100
     low, high = np.percentile(resampled, [tail, 100 - tail], axis=0)
     return low, high
+
+
+def welch_interval(a: np.ndarray, b: np.ndarray, confidence: float = CONFIDENCE) -> dict | None:
+    """Difference of means a - b of two independent samples (S_a,), (S_b,) and its Welch Student-t interval
+    (unequal variances, Welch-Satterthwaite degrees of freedom); None below two seeds in either.
+
+    Where neither sample varies the interval is the difference itself: there is no spread to widen it.
+    """
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if min(a.size, b.size) < 2:
+        return None
+    difference = float(a.mean() - b.mean())
+    va, vb = a.var(ddof=1) / a.size, b.var(ddof=1) / b.size  # squared standard errors
+    if va + vb == 0:
+        return {"difference": difference, "ci_low": difference, "ci_high": difference, "df": None}
+    df = (va + vb) ** 2 / (va ** 2 / (a.size - 1) + vb ** 2 / (b.size - 1))
+    half = float(stats.t.ppf((1 + confidence) / 2, df=df) * np.sqrt(va + vb))
+    return {"difference": difference, "ci_low": difference - half, "ci_high": difference + half, "df": float(df)}
+
+
+def verdict(interval: dict | None) -> str:
+    """A claim that a - b > 0: "holds" when the whole interval is above zero, "does not hold" when it is below,
+    "not shown" when it covers zero or there is no interval."""
+    if interval is None or interval["ci_low"] <= 0 <= interval["ci_high"]:
+        return "not shown"
+    return "holds" if interval["ci_low"] > 0 else "does not hold"
 
 
 # --- curves on a common grid -------------------------------------------------------------------------------------
@@ -304,6 +331,32 @@ def summarize(runs: list[Run], root: Path | None = None) -> dict:
     return summary
 
 
+def finished(run: Run) -> bool:
+    """Whether the run's evaluations reach its budget (within half an eval interval: env steps come in chunks)."""
+    return run.steps[-1] >= run.env_steps - run.eval_every / 2
+
+
+def areas_under_curve(runs: list[Run], grid: np.ndarray) -> np.ndarray:
+    """Each seed's success curve averaged over grid (G,) by the trapezoid rule: its mean success from grid[0]
+    to grid[-1], the sample-efficiency figure that rewards getting there sooner. Returns (S,)."""
+    curves = np.stack([on_grid(r.steps, r.success, grid) for r in runs])  # (S, G)
+    return trapezoid(curves, grid, axis=1) / (grid[-1] - grid[0])
+
+
+def versus(reference: list[Run], other: list[Run]) -> dict:
+    """Reference against another label of one task, seeds independent: the difference (reference − other) of final
+    success and of the area under the success curve (on the grid both labels' seeds cover), each with its Welch
+    95% interval and `verdict`. A pair with an unfinished run gets "not shown": the claim is about the budget."""
+    both = reference + other
+    grid = common_grid([r.steps for r in both], min(r.eval_every for r in both))  # (G,)
+    final = welch_interval([r.success[-1] for r in reference], [r.success[-1] for r in other])
+    area = welch_interval(areas_under_curve(reference, grid), areas_under_curve(other, grid)) if grid.size > 1 else None
+    done = all(map(finished, both))
+    return {"seeds": [len(reference), len(other)], "finished": done, "area_to": int(grid[-1]),
+            "final": final, "final_verdict": verdict(final) if done else "not shown",
+            "area": area, "area_verdict": verdict(area) if done else "not shown"}
+
+
 def last_q_vs_mc(runs: list[Run], max_env_steps: int | None) -> tuple[list[float], list[float], list[dict]]:
     """Pairs of each run's last evaluation (within `max_env_steps`) pooled over seeds, and each run's summary."""
     q, mc, per_run = [], [], []
@@ -417,6 +470,27 @@ def wall_cell(wall: dict) -> str:
     return f"seed {wall['seed']}: {took} for {wall['env_steps']:,} env steps ({rate:.1f} env steps/s)"
 
 
+def _difference_cell(interval: dict | None) -> str:
+    if interval is None:
+        return "— (fewer than 2 seeds)"
+    return f"{interval['difference']:+.2f} [{interval['ci_low']:+.2f}, {interval['ci_high']:+.2f}]"
+
+
+def versus_lines(reference: str, pairs: dict) -> list[str]:
+    """The `--versus` table of one task: reference minus each other label, with the verdicts."""
+    lines = [f"{reference} against each other label (difference {reference} − other, Welch 95% interval, seeds "
+             "independent; the area is the mean success over the env steps both labels' seeds cover):", "",
+             f"| {reference} vs | seeds | final difference [95% CI] | final | area difference [95% CI] | area |",
+             "|---|---|---|---|---|---|"]
+    for label, pair in pairs.items():
+        unfinished = "" if pair["finished"] else " (unfinished)"
+        lines.append(f"| {label} | {pair['seeds'][0]} vs {pair['seeds'][1]} | {_difference_cell(pair['final'])} | "
+                     f"{pair['final_verdict']}{unfinished} | {_difference_cell(pair['area'])} to "
+                     f"{pair['area_to']:,} | {pair['area_verdict']}{unfinished} |")
+    return lines + ["", "holds: the interval is above 0; does not hold: below 0; not shown: it covers 0, a label "
+                    "has fewer than 2 seeds, or a run has not reached its budget.", ""]
+
+
 def markdown(report: dict) -> str:
     """report.md: one table per task with its plot."""
     header = ["label", "seeds", "start", "final ± 95% CI", f"final IQM [95% CI] ({MIN_IQM_SEEDS}+ seeds)",
@@ -428,6 +502,8 @@ def markdown(report: dict) -> str:
                   "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(_row(label, s)) + " |" for label, s in entry["labels"].items()]
         lines.append("")
+        for reference, pairs in entry["versus"].items():
+            lines += versus_lines(reference, pairs)
         if entry.get("q_vs_mc_plot"):
             lines += ["Critic against Monte-Carlo returns at each run's last evaluation (target critic's Q of the "
                       "executed chunk vs the discounted return collected from that decision point on):", "",
@@ -455,15 +531,20 @@ def markdown(report: dict) -> str:
 
 def build_report(paths: list[Path | str], out: Path | str = "report", title: str | None = None,
                  label_by: tuple[str, ...] = (), max_env_steps: int | None = None,
-                 metric: str = "eval", records: bool = False) -> tuple[dict, str]:
+                 metric: str = "eval", records: bool = False, references: tuple[str, ...] = ()) -> tuple[dict, str]:
     """Find the runs under `paths` and write <task>.png, <task>-q_vs_mc.png, report.md and report.json into `out`
-    (with `records`, also each run's record files under `out/runs`: `keep_records`); returns the report and its
-    markdown."""
+    (with `records`, also each run's record files under `out/runs`: `keep_records`; with `references`, each of
+    those labels against each other label of its task: `versus`); returns the report and its markdown."""
     groups = group_runs(find_runs(paths, tuple(label_by), max_env_steps, metric))
+    found = sorted({label for labels in groups.values() for label in labels})
+    missing = [reference for reference in references if reference not in found]
+    if missing:
+        raise OGPOError(f"--versus {', '.join(map(repr, missing))}: not a label of these runs; their labels: "
+                        f"{', '.join(found)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     report = {"title": title or "OGPO report", "label_by": list(label_by), "max_env_steps": max_env_steps,
-              "metric": metric, "tasks": {}}
+              "metric": metric, "versus": list(references), "tasks": {}}
     every = [run for labels in groups.values() for runs in labels.values() for run in runs]
     root = Path(os.path.commonpath([run.path for run in every])) if len(every) > 1 else every[0].path.parent
     report["runs_root"] = root.name  # runs are named relative to it
@@ -479,6 +560,9 @@ def build_report(paths: list[Path | str], out: Path | str = "report", title: str
             pairs[label] = (q, mc)
         q_plot = q_vs_mc_figure(pairs, out / f"{task}-q_vs_mc.png", f"{task}: critic vs Monte-Carlo")
         report["tasks"][task] = {"plot": plot.name, "labels": summaries, "q_vs_mc_plot": q_plot.name if q_plot else None}
+        report["tasks"][task]["versus"] = {
+            reference: {label: versus(labels[reference], runs) for label, runs in labels.items() if label != reference}
+            for reference in references if reference in labels}
     text = markdown(report)
     (out / "report.md").write_text(text)
     (out / "report.json").write_text(json.dumps(report, indent=2) + "\n")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import ogpo
 from ogpo import OGPOError
@@ -24,7 +25,9 @@ from ogpo.report import (
     steps_to_threshold,
     summarize,
     t_interval,
+    verdict,
     wall_cell,
+    welch_interval,
 )
 
 T_975 = {1: 12.706204736174707, 2: 4.302652729911275, 4: 2.7764451051977987}  # Student-t 97.5% quantiles by df
@@ -318,3 +321,56 @@ def test_runs_record_the_commit_they_were_trained_under(tmp_path, monkeypatch):
     RunDir(tmp_path / "run", cfg, resume=True).close()  # the same code again: no second entry
     assert read_provenance(tmp_path / "run")["commits"] == [*([commit] if commit else []), "c" * 40]
     assert read_provenance(tmp_path) is None
+
+
+def test_welch_interval_is_scipys_unequal_variance_interval_and_the_verdict_reads_its_sign():
+    a, b = np.array([0.96, 0.90, 1.00]), np.array([0.52, 0.80, 0.64, 0.70])
+    interval = welch_interval(a, b)
+    expected = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    assert interval["difference"] == pytest.approx(a.mean() - b.mean())
+    assert (interval["ci_low"], interval["ci_high"]) == pytest.approx((expected.low, expected.high))
+    assert verdict(interval) == "holds" and verdict(welch_interval(b, a)) == "does not hold"
+    assert verdict(welch_interval(a, a[::-1] - 0.01)) == "not shown"  # the interval covers 0
+    assert welch_interval(a, b[:1]) is None and verdict(None) == "not shown"
+    constant = welch_interval(np.ones(3), np.full(3, 0.5))  # no spread: the interval is the difference
+    assert constant["ci_low"] == constant["ci_high"] == 0.5 and verdict(constant) == "holds"
+
+
+def test_versus_compares_final_success_and_area_and_withholds_a_verdict_from_unfinished_runs(tmp_path, capsys):
+    steps = range(0, 8001, 2000)
+    curves = {"ogpo+": [(0.4, 0.6, 0.8, 0.9, 0.95), (0.4, 0.7, 0.8, 0.9, 1.0), (0.4, 0.6, 0.9, 1.0, 0.9)],
+              "qc": [(0.4, 0.3, 0.4, 0.5, 0.5), (0.4, 0.4, 0.5, 0.5, 0.6), (0.4, 0.3, 0.3, 0.4, 0.4)],
+              "dsrl": [(0.4, 0.9, 1.0, 0.9, 1.0), (0.4, 0.2, 0.3, 0.5, 0.7), (0.4, 0.8, 0.9, 1.0, 1.0)],
+              "expo": [(0.4, 0.2, 0.2, 0.3, 0.3), (0.4, 0.1, 0.2, 0.2, 0.3), (0.4, 0.2, 0.1)]}  # seed 2 stopped at 4k
+    for label, seeds in curves.items():
+        for seed, curve in enumerate(seeds):
+            write_run(tmp_path / "runs" / label / f"seed{seed}", list(zip(steps, curve)), seed=seed, sweep=label)
+    out = tmp_path / "report"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out), "--versus", "ogpo+", "qc"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    pairs = report["tasks"]["toy-pointmaze"]["versus"]["ogpo+"]
+    assert report["versus"] == ["ogpo+", "qc"] and set(pairs) == {"qc", "dsrl", "expo"}
+    against_qc = report["tasks"]["toy-pointmaze"]["versus"]["qc"]  # each reference against every other label
+    assert against_qc["ogpo+"]["final"]["difference"] == pytest.approx(-pairs["qc"]["final"]["difference"])
+    assert against_qc["ogpo+"]["final_verdict"] == "does not hold"
+    ours = np.array(curves["ogpo+"])
+    area = lambda c: (c.sum(-1) - (c[..., 0] + c[..., -1]) / 2) / (c.shape[-1] - 1)  # noqa: E731  trapezoid, on the grid
+    qc = pairs["qc"]
+    assert qc["final"]["difference"] == pytest.approx(ours[:, -1].mean() - 0.5)
+    assert qc["area"]["difference"] == pytest.approx(area(ours).mean() - area(np.array(curves["qc"])).mean())
+    assert qc["final_verdict"] == qc["area_verdict"] == "holds" and qc["area_to"] == 8000
+    assert pairs["dsrl"]["final_verdict"] == pairs["dsrl"]["area_verdict"] == "not shown"  # its seeds straddle ours
+    expo = pairs["expo"]  # far below, but one seed has not run its budget: its area is taken to 4k, no verdict
+    assert not expo["finished"] and expo["area_to"] == 4000
+    assert expo["final"]["ci_low"] > 0
+    assert expo["final_verdict"] == expo["area_verdict"] == "not shown"
+    text = capsys.readouterr().out
+    row = next(line for line in text.splitlines() if line.startswith("| qc | 3 vs 3 |"))
+    assert f"{qc['final']['difference']:+.2f} [" in row and row.count("| holds |") == 2
+    assert "| not shown (unfinished) |" in next(line for line in text.splitlines() if line.startswith("| expo | 3 vs 3 |"))
+
+
+def test_versus_names_the_labels_when_its_label_is_not_among_them(tmp_path, capsys):
+    write_run(tmp_path / "runs" / "qc", SEED_A, algo="qc")
+    assert main(["report", str(tmp_path / "runs"), "--out", str(tmp_path / "r"), "--versus", "qc", "ogpo"]) == 2
+    assert "--versus 'ogpo': not a label of these runs; their labels: qc" in capsys.readouterr().err
