@@ -127,7 +127,7 @@ class ActorConfig:
     critic_on_success: bool = False
     """Train the critics on success-buffer batches too (OGPO+), as critic.success_batch says."""
     success_min_steps: int = -1
-    """The success buffer feeds cloning and critic batches once it holds this many steps; -1: bc_batch_size*UTD+H (authors)."""
+    """The success buffer feeds cloning and critic batches once it holds this many steps; -1: bc_batch_size*max(1, UTD)+H (authors')."""
     act_best_of_n: int = 8
     """Rollout chunks are the best of this many EMA-actor SDE samples under the target critic (authors: 8; 1: one sample)."""
     act_heads: int = 2

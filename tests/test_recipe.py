@@ -83,6 +83,16 @@ def test_success_buffer_waits_for_min_steps_then_feeds_cloning_and_critic():
     assert gated.critic_updates == open_.critic_updates == 1  # one critic update, as UTD counts it
 
 
+def test_the_authors_gate_is_one_success_batch_per_update_round_and_never_less_than_one_batch():
+    # Their rule, success_batch * UTD + H, with UTD a whole number of batches per round; a fractional UTD (the cpu
+    # preset's 0.25) still draws a whole batch per update, so the gate stays at one batch plus a chunk.
+    def gate(utd):
+        return tiny_algo(**{"actor.bc_batch_size": 128, "train.utd": utd}).success_min_steps
+    horizon = tiny_algo().policy.horizon
+    assert gate(1.0) == 128 + horizon and gate(4.0) == 4 * 128 + horizon
+    assert gate(0.25) == gate(0.05) == 128 + horizon  # was ceil(128 * 0.25) + H = 36: one 39-step success opened it
+
+
 def test_half_success_batches_follow_the_gate():
     replay = two_episode_replay()
     algo = tiny_algo(**{"actor.critic_on_success": True, "critic.success_batch": "half", "critic.batch_size": 64,

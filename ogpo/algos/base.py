@@ -283,11 +283,13 @@ class Algorithm:
     @property
     def success_min_steps(self) -> int:
         """Successful steps the success buffer needs before it is used: `actor.success_min_steps`, or with -1 the
-        authors' rule, one success batch per update at the UTD ratio plus one chunk (paper preset: 256*1+4)."""
+        authors' rule, what one update round samples from it plus one chunk (paper preset: 256*1+4). Their UTD is
+        a whole number of batches drawn at once; below 1 an update still draws a whole batch, so the rule never
+        opens on fewer steps than one batch (cpu preset: 128*1+4, not 128*0.25+4, which one short success met)."""
         a = self.cfg.actor
         if a.success_min_steps >= 0:
             return max(1, a.success_min_steps)
-        return math.ceil(a.bc_batch_size * self.cfg.train.utd) + self.policy.horizon
+        return math.ceil(a.bc_batch_size * max(1.0, self.cfg.train.utd)) + self.policy.horizon
 
     def success_ready(self, replay: ReplayBuffer) -> bool:
         return replay.num_successful >= self.success_min_steps
