@@ -169,7 +169,7 @@ def _field_default(config: dict, key: str, where: Path):
     return getattr(getattr(resolved, section), name)
 
 
-PROVENANCE_KEYS = ("commit", "grid_file", "preset", "overrides")
+PROVENANCE_KEYS = ("commit", "grid_file", "preset", "overrides", "start")
 
 
 def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
@@ -177,7 +177,8 @@ def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
     None where the run predates them, "" where ogpo was no git checkout), `grid_file` (the sweep's --grid file,
     relative to its git checkout where one holds it (`checkout_relative`); ""
     for flags only or no sweep; None where sweep.json predates it), `preset` (config.json) and `overrides` (the
-    sweep's [set] / --set overrides, its variant's included; None for a run not made by a sweep)."""
+    sweep's [set] / --set overrides, its variant's included; None for a run not made by a sweep) and `start` (the
+    SHA-256 of the BC start's policy file that provenance.json records; None where the run predates it)."""
     provenance = read_provenance(path)
     if sweep is None:
         grid_file = ""  # not a sweep's run: no grid file
@@ -186,7 +187,8 @@ def run_provenance(path: Path, config: dict, sweep: dict | None) -> dict:
     else:
         grid_file = checkout_relative(sweep["grid_file"]) if sweep["grid_file"] else ""
     return {"commit": None if provenance is None else ", ".join(provenance["commits"]), "grid_file": grid_file,
-            "preset": config.get("preset"), "overrides": None if sweep is None else sweep.get("overrides")}
+            "preset": config.get("preset"), "overrides": None if sweep is None else sweep.get("overrides"),
+            "start": None if provenance is None else provenance.get("start", {}).get("policy_sha256")}
 
 
 def agreed(values: list[tuple[str, object]]) -> object:
@@ -213,6 +215,8 @@ def _provenance_value(key: str, value) -> str:
         return "not recorded"
     if key == "overrides":
         return f"`{', '.join(f'{k}={v}' for k, v in value.items())}`" if value else "none"
+    if key == "start":
+        return f"`{value[:12]}`"
     if key == "commit" and value:
         return ", ".join(f"`{commit[:12]}{'+dirty' if commit.endswith('+dirty') else ''}`"
                          for commit in value.split(", "))
@@ -222,7 +226,7 @@ def _provenance_value(key: str, value) -> str:
 def provenance_line(provenance: dict) -> str:
     """report.md's Provenance line: each key's value, or where runs disagree each value with its number of runs."""
     parts = []
-    for key, label in zip(PROVENANCE_KEYS, ("commit", "grid", "preset", "overrides")):
+    for key, label in zip(PROVENANCE_KEYS, ("commit", "grid", "preset", "overrides", "BC start")):
         value = provenance[key]
         if isinstance(value, list):
             shown = "; ".join(f"{_provenance_value(key, e['value'])} ({len(e['runs'])} run"

@@ -16,9 +16,10 @@ from ogpo.config import build_config
 from ogpo.envs.registry import get_task
 from ogpo.envs.toy import SUCCESS_REWARD, bimodal_expert, bimodal_reward
 from ogpo.policies import make_policy
-from ogpo.train.checkpoint import load_checkpoint, save_checkpoint
+from ogpo.train.checkpoint import group_sha256, load_checkpoint, save_checkpoint
 from ogpo.train.online import finetune
 from ogpo.train.pretrain import pretrain
+from ogpo.train.rundir import read_provenance
 from helpers import assert_groups_equal, filled_replay, fill_noise_chunks, same
 
 BASELINES = ("qc", "dsrl", "expo")
@@ -402,6 +403,9 @@ def test_online_loop_resumes_exactly(name, tmp_path, bimodal_bc):
     cut = finetune(cfg, tmp_path / "cut", init_checkpoint=bimodal_bc, progress=False, stop_after_env_steps=96)
     assert cut["interrupted_at"] < full["env_steps"]
     assert finetune(None, tmp_path / "cut", resume=True, progress=False)["env_steps"] == full["env_steps"]
+    start = {"policy_sha256": group_sha256(bimodal_bc, "policy")}  # what `ogpo report` checks a shared start by
+    assert start["policy_sha256"] is not None
+    assert read_provenance(tmp_path / "full")["start"] == read_provenance(tmp_path / "cut")["start"] == start
     _, a = load_checkpoint(tmp_path / "full")
     _, b = load_checkpoint(tmp_path / "cut")
     algo = make_algorithm(make_policy(1, 2, cfg.policy), cfg)

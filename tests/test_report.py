@@ -38,9 +38,9 @@ SEED_B = ((0, 0.4), (1990, 0.2), (3990, 0.5), (6000, 0.8), (8000, 0.8))
 
 
 def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None, preset="cpu", commits=None,
-              grid_file=None):
+              grid_file=None, start=None):
     """A fine-tuning run directory in the layout RunDir writes: config.json, metrics.jsonl (+ sweep.json, with
-    `grid_file`; + provenance.json with `commits`)."""
+    `grid_file`; + provenance.json with `commits` and the BC `start`'s policy checksum)."""
     overrides = {"train.seed": seed, "train.eval_every": 2000, "train.env_steps": 8000, **(overrides or {})}
     cfg = build_config(preset, task="toy-pointmaze", algo=algo, overrides=overrides)
     path.mkdir(parents=True)
@@ -57,7 +57,8 @@ def write_run(path, evals, algo="ogpo+", seed=0, overrides=None, sweep=None, pre
                                                      "label": sweep, "grid_file": grid_file,
                                                      "overrides": {k: v for k, v in overrides.items() if k != "train.seed"}}))
     if commits is not None:
-        (path / "provenance.json").write_text(json.dumps({"ogpo_version": "0.1.0", "commits": commits}))
+        start = {} if start is None else {"start": {"policy_sha256": start}}
+        (path / "provenance.json").write_text(json.dumps({"ogpo_version": "0.1.0", "commits": commits, **start}))
     return path
 
 
@@ -271,18 +272,23 @@ def test_report_records_the_commit_grid_preset_and_overrides_the_runs_came_from(
     from ogpo.report import build_report
 
     a, b = "a" * 40, "b" * 40 + "+dirty"
-    sweep = {"sweep": "ogpo+", "grid_file": "grids/toy.toml", "overrides": {"actor.lr": 1e-4}, "commits": [a]}
+    start, rebuilt = "d" * 64, "e" * 64  # one BC start's policy checksum, and a start rebuilt on another machine
+    sweep = {"sweep": "ogpo+", "grid_file": "grids/toy.toml", "overrides": {"actor.lr": 1e-4}, "commits": [a],
+             "start": start}
     for seed in (0, 1):
         write_run(tmp_path / "sweep" / f"seed{seed}", SEED_A, seed=seed, **sweep)
     report, text = build_report([tmp_path / "sweep"], tmp_path / "one")
     overrides = {"train.eval_every": 2000, "train.env_steps": 8000, "actor.lr": 1e-4}  # the sweep's, seed aside
-    assert report["provenance"] == {"commit": a, "grid_file": "grids/toy.toml", "preset": "cpu", "overrides": overrides}
+    assert report["provenance"] == {"commit": a, "grid_file": "grids/toy.toml", "preset": "cpu", "overrides": overrides,
+                                    "start": start}
     assert json.loads((tmp_path / "one" / "report.json").read_text())["provenance"] == report["provenance"]
     assert (f"Provenance: commit `{a[:12]}`, grid `grids/toy.toml`, preset `cpu`, overrides "
-            "`train.eval_every=2000, train.env_steps=8000, actor.lr=0.0001`.") in text.splitlines()
+            f"`train.eval_every=2000, train.env_steps=8000, actor.lr=0.0001`, BC start `{start[:12]}`."
+            ) in text.splitlines()
 
-    # Runs that disagree: another commit (resumed under a third one), the paper preset, no sweep, none recorded.
-    write_run(tmp_path / "other" / "resumed", SEED_B, seed=2, commits=[b, a])
+    # Runs that disagree: another commit (resumed under a third one) from another BC start, the paper preset, no
+    # sweep, none recorded.
+    write_run(tmp_path / "other" / "resumed", SEED_B, seed=2, commits=[b, a], start=rebuilt)
     write_run(tmp_path / "other" / "paper", SEED_B, seed=3, preset="paper", commits=[b])
     write_run(tmp_path / "other" / "old", SEED_B, seed=4)  # written before runs recorded their commit
     report, text = build_report([tmp_path], tmp_path / "all")
@@ -299,6 +305,10 @@ def test_report_records_the_commit_grid_preset_and_overrides_the_runs_came_from(
             "not recorded (1 run)") in line
     assert "preset `cpu` (4 runs); `paper` (1 run)" in line and "grid `grids/toy.toml` (2 runs); none (3 runs)" in line
     assert "not recorded (3 runs)" in line  # no sweep: the overrides of a plain run are not recorded
+    assert provenance["start"] == [{"value": start, "runs": ["sweep/seed0", "sweep/seed1"]},
+                                   {"value": rebuilt, "runs": ["other/resumed"]},
+                                   {"value": None, "runs": ["other/paper", "other/old"]}]
+    assert f"BC start `{start[:12]}` (2 runs); `{rebuilt[:12]}` (1 run); not recorded (2 runs)" in line
 
 
 def test_runs_record_the_commit_they_were_trained_under(tmp_path, monkeypatch):

@@ -235,6 +235,13 @@ def resolve_checkpoint(path: Path | str) -> Path:
     return find_checkpoint(path).path
 
 
+def group_sha256(path: Path | str, group: str) -> str | None:
+    """The SHA-256 that the checkpoint `path` resolves to records for its `group` file (None for a checkpoint
+    written before checksums existed): what makes two runs' starts comparable without their files."""
+    ckpt = find_checkpoint(path, groups=(group,)).path
+    return json.loads((ckpt / "meta.json").read_text()).get("files", {}).get(f"{group}.safetensors", {}).get("sha256")
+
+
 def load_checkpoint(path: Path | str, groups: tuple[str, ...] | None = None,
                     resolved: Resolved | None = None) -> tuple[dict, dict[str, Any]]:
     """Return (meta, {group: state}) of a checkpoint; `groups` limits what is read (and verified)."""

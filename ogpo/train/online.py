@@ -39,7 +39,7 @@ from ogpo.envs.vector import ChunkSteps, VecEnv
 from ogpo.normalization import Normalizer
 from ogpo.policies import task_policy
 from ogpo.train import evaluate as evaluation
-from ogpo.train.checkpoint import find_checkpoint, load_checkpoint, report_skipped, save_checkpoint
+from ogpo.train.checkpoint import find_checkpoint, group_sha256, load_checkpoint, report_skipped, save_checkpoint
 from ogpo.train.critic_pretrain import pretrain_critic
 from ogpo.train.rundir import RunDir, plot_q_vs_mc, plot_success, write_q_vs_mc
 from ogpo.train.timing import shares
@@ -226,7 +226,8 @@ class Trainer:
                             f"not {cfg.train.task!r}; pass --task {init_meta['task']['name']} or a matching checkpoint")
         task = task_from_metadata(init_meta["task"])  # the BC data's environment (robomimic env_args) if recorded
         check_demos(cfg, task, demos)
-        return cls(cfg, RunDir(run_path, cfg), task, Normalizer.from_dict(init_meta["normalizer"]),
+        start = {"policy_sha256": group_sha256(init_checkpoint, "policy")}
+        return cls(cfg, RunDir(run_path, cfg, start=start), task, Normalizer.from_dict(init_meta["normalizer"]),
                    str(Path(init_checkpoint).resolve()), bc_policy=init_states["policy"],
                    bc_steps=init_meta.get("bc_steps"), demos=demos)
 

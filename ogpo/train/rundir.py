@@ -58,9 +58,10 @@ def unlock_run(path: Path, handle) -> None:
 
 
 PROVENANCE_FILE = "provenance.json"
-"""RUN/provenance.json: {"ogpo_version", "commits"}: the version the run started with, and the git commits of the
-code that trained it, one more each time a resume runs other code (`source_commit`; empty where ogpo is no git
-checkout)."""
+"""RUN/provenance.json: {"ogpo_version", "commits", "start"}: the version the run started with, the git commits of
+the code that trained it, one more each time a resume runs other code (`source_commit`; empty where ogpo is no git
+checkout), and for a fine-tuning run the BC start it loaded, {"policy_sha256"} (the start checkpoint's own
+checksum of its policy file): runs that report one start started from the same network, on any machine."""
 
 
 @functools.cache
@@ -90,9 +91,9 @@ def checkout_relative(path: str) -> str:
     return path if root is None else resolved.relative_to(root).as_posix()
 
 
-def record_provenance(path: Path) -> None:
+def record_provenance(path: Path, start: dict | None = None) -> None:
     """Add this process's `source_commit` to `path/provenance.json` (written at a run's start, extended by a
-    resume that runs other code)."""
+    resume that runs other code), and the run's BC `start` where given (a new run; a resume keeps the first)."""
     from ogpo import __version__
 
     file = path / PROVENANCE_FILE
@@ -101,6 +102,8 @@ def record_provenance(path: Path) -> None:
     if commit is not None and record["commits"][-1:] != [commit]:
         record["commits"].append(commit)
     record.setdefault("ogpo_version", __version__)  # the version the run started with
+    if start is not None:
+        record.setdefault("start", start)
     write_json_atomic(file, record)
 
 
@@ -117,7 +120,8 @@ def to_float(value) -> float:
 class RunDir:
     """Owns one run's files. Metric rows always carry `env_steps`, `phase` and `time_s`."""
 
-    def __init__(self, path: Path | str, cfg: RunConfig, resume: bool = False, purge_step: int | None = None):
+    def __init__(self, path: Path | str, cfg: RunConfig, resume: bool = False, purge_step: int | None = None,
+                 start: dict | None = None):
         self.path = Path(path)
         self.cfg = cfg
         self.path.mkdir(parents=True, exist_ok=True)
@@ -129,7 +133,7 @@ class RunDir:
         self._lock = lock_run(self.path)
         if not resume:
             write_json_atomic(self.path / "config.json", cfg.to_dict())
-        record_provenance(self.path)
+        record_provenance(self.path, start)
         self.num_rows = self._count_rows()
         self._start = time.time()
         self._writer = None
