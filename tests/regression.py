@@ -106,7 +106,7 @@ def add_run(name: str, root: Path) -> None:
     fixture = json.loads(FIXTURE.read_text())
     if name in fixture["runs"]:
         raise SystemExit(f"{FIXTURE} already records {name}; it is what the code must reproduce, not replaced")
-    if fixture["platform"] != platform_id():
+    if not describes(fixture["platform"], platform_id()):
         raise SystemExit(f"{FIXTURE} was recorded on {fixture['platform']}; this is {platform_id()}: record there")
     fixture["runs"].update(record(root, [name]))
     FIXTURE.write_text(dump(fixture))
@@ -117,27 +117,46 @@ def add_platform(root: Path) -> None:
     the fixture records: `tests/test_regression.py` passing here on the other runs says so."""
     fixture = json.loads(FIXTURE.read_text())
     here = platform_id()
-    if here == fixture["platform"] or any(p["platform"] == here for p in fixture.get("platforms", [])):
+    if here == fixture["platform"] or any(p["platform"] == here for p in fixture.get("platforms", [])):  # exactly
         raise SystemExit(f"{FIXTURE} already has rows of {here}")
     fixture.setdefault("platforms", []).append({"platform": here, "runs": record(root, list(PLATFORM_BOUND))})
     FIXTURE.write_text(dump(fixture))
 
 
 def platform_id() -> dict:
+    """This machine as the fixture names platforms. A CPU's name alone can cover several generations ("AMD EPYC"
+    on Zen 3 to Zen 5), whose kernels round differently, so the id also holds /proc/cpuinfo's family and model and
+    the instruction set torch dispatches to."""
     import torch
 
-    return {"machine": platform.machine(), "processor": _cpu_model(), "torch": torch.__version__,
+    return {"machine": platform.machine(), "processor": _cpuinfo("model name", platform.processor()),
+            "cpu_family": _cpuinfo("cpu family"), "cpu_model": _cpuinfo("model"),
+            "isa": torch.backends.cpu.get_cpu_capability(), "torch": torch.__version__,
             "python": platform.python_version()}
 
 
-def _cpu_model() -> str:
+def _cpuinfo(field: str, default: str = "") -> str:
+    """The first /proc/cpuinfo line of `field` ("model name", "cpu family", "model"), or `default`."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            name, _, value = line.partition(":")
+            if name.strip() == field:
+                return value.strip()
     except OSError:
         pass
-    return platform.processor()
+    return default
+
+
+def describes(recorded: dict, here: dict) -> bool:
+    """Whether a platform the fixture recorded is `here`: every key it names agrees (one recorded before ids held
+    the CPU family, model and instruction set names any CPU of its name)."""
+    return all(here.get(key) == value for key, value in recorded.items())
+
+
+def platform_rows(fixture: dict, here: dict) -> dict:
+    """The platform-bound rows of the most specific `platforms` entry that describes `here` ({} if none)."""
+    matches = [p for p in fixture.get("platforms", []) if describes(p["platform"], here)]
+    return max(matches, key=lambda p: len(p["platform"]))["runs"] if matches else {}
 
 
 if __name__ == "__main__":

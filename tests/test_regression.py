@@ -7,13 +7,13 @@ import math
 
 import pytest
 
-from regression import CUBE, FIXTURE, PLATFORM_BOUND, platform_id, pointmaze_overrides, run_rows
+from regression import CUBE, FIXTURE, PLATFORM_BOUND, describes, platform_id, platform_rows, pointmaze_overrides, run_rows
 
 RECORDED = json.loads(FIXTURE.read_text())
 HERE = platform_id()
-SAME_PLATFORM = RECORDED["platform"] == HERE
+SAME_PLATFORM = describes(RECORDED["platform"], HERE)
 RTOL = 0.0 if SAME_PLATFORM else 1e-3  # other CPUs' kernels round differently; see tests/regression.py
-PLATFORM_ROWS = next((p["runs"] for p in RECORDED.get("platforms", []) if p["platform"] == HERE), {})
+PLATFORM_ROWS = platform_rows(RECORDED, HERE)
 """This CPU's own rows of the platform-bound runs, where the fixture has them (compared bit for bit)."""
 
 
