@@ -197,11 +197,20 @@ def cmd_eval(args) -> dict:
     from ogpo.envs.registry import task_from_metadata
     from ogpo.sweep import parse_assignments
     from ogpo.train.evaluate import evaluate, evaluate_acting_rule, load_acting_policy
+    from ogpo.train.rundir import write_q_vs_mc
     from ogpo.video import VideoRequest, prepare_rendering
 
     rule = args.mode == "acting"
     overrides = parse_assignments(args.set or [], "--set")
-    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device, rule=rule, overrides=overrides)
+    policy, normalizer, meta = load_acting_policy(args.checkpoint, args.device, rule=rule or bool(args.q_vs_mc),
+                                                  overrides=overrides)
+    probe = None
+    if args.q_vs_mc:  # the whole method was loaded: its critic scores what the chosen policy executes
+        probe = policy.value_probe()
+        if probe is None:
+            raise OGPOError(f"{meta['config']['train']['algo']} has no Q critic of what it executes (DPPO learns a "
+                            "V(s)): there is no Q-vs-Monte-Carlo diagnostic; drop --q-vs-mc")
+        policy = policy if rule else policy.evaluation_policy()
     task = task_from_metadata(meta["task"])
     video = None
     if args.video:
@@ -211,14 +220,17 @@ def cmd_eval(args) -> dict:
         torch.set_num_threads(args.threads)
     if rule:
         result = evaluate_acting_rule(task, policy, normalizer, args.episodes, args.envs, args.seed, args.device,
-                                      video=video)
+                                      probe=probe, video=video)
     else:
         result = evaluate(task, policy, normalizer, args.episodes, args.envs, args.seed, args.mode, args.device,
-                          video=video)
+                          probe=probe, video=video)
     out = {"task": task.name, "checkpoint": meta["checkpoint_path"], "mode": args.mode,
            "success_rate": result["eval/success_rate"], "episodes": result["eval/episodes"],
            "return": result["eval/return"], "length": result["eval/length"],
            **({"overrides": overrides} if overrides else {}),
+           **({"q_vs_mc": {k.split("/", 1)[1]: v for k, v in result.items() if k.startswith("q_vs_mc/")},
+               "q_vs_mc_file": str(write_q_vs_mc(Path(args.q_vs_mc), meta["loop"]["env_steps"], probe.pairs))}
+              if probe is not None else {}),
            **({"videos": [str(path) for path in video.written]} if video else {})}
     print(json.dumps(out))
     return out
@@ -245,6 +257,11 @@ def add_eval(sub, argv: list[str]) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads (default 0: torch's own choice)")
     p.add_argument("--video", metavar="DIR", help="write MP4s of the first episodes here (offscreen rendering)")
     p.add_argument("--video-episodes", type=int, default=4, help="episodes to film with --video")
+    p.add_argument("--q-vs-mc", metavar="DIR",
+                   help="also score every executed decision with the run's target critic and pair it with its "
+                        "Monte-Carlo return, as a run's own evaluations do (q_vs_mc/*); writes the pairs to "
+                        "DIR/q_vs_mc/<env steps>.json (a run directory: where `ogpo report` reads them) and prints "
+                        "their bias and correlation (fine-tuning checkpoints of methods with a Q critic)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="change how the checkpoint acts, not its networks (repeatable), e.g. qc.best_of_n=1 for QC's "
                         "acting rule with one candidate")

@@ -275,6 +275,33 @@ def test_dsrl_td_target(variant):
     assert how == expected_how and q.shape == ((3 if variant == "noise" else 2), 6)
 
 
+@pytest.mark.parametrize("variant", ["noise", "na"])
+def test_dsrl_value_probe_scores_what_it_executed(variant):
+    """Noise variant: Q_W' of the noise each evaluated chunk came from, with chunk-level returns; NA: the action
+    critic of the chunk, with per-step returns. One (Q, return) pair per decision of a real evaluation."""
+    from ogpo.critics import aggregate
+    from ogpo.normalization import Normalizer
+    from ogpo.train.evaluate import evaluate
+
+    algo = tiny_algo("dsrl", **({"dsrl.variant": variant}))
+    algo.update(filled_replay(24, capacity=64, random_ends=True))
+    probe = algo.value_probe()
+    obs = torch.randn(5, 1)
+    chunks = algo.sample(obs, "ode", torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        scored = algo.sampled_noise if variant == "noise" else chunks
+        torch.testing.assert_close(probe.q(obs, chunks), aggregate(algo.critic_target(obs, scored), "mean"))
+    assert probe.chunk_reward == ("max" if variant == "noise" else None)
+    if variant == "noise":
+        with pytest.raises(Exception, match="last `sample` call, of 5 states, not 3"):
+            probe.q(obs[:3], chunks[:3])
+    task = get_task("toy-bimodal")
+    norm = Normalizer(np.zeros(1, np.float32), np.ones(1, np.float32), -np.ones(2, np.float32), np.ones(2, np.float32))
+    result = evaluate(task, algo.evaluation_policy(), norm, 8, 4, seed=0, probe=probe)
+    assert len(probe.pairs) == 8 and np.isfinite(np.asarray(probe.pairs)).all()  # one decision per bandit episode
+    assert result["q_vs_mc/mc_mean"] == pytest.approx(result["eval/return"])
+
+
 def test_dsrl_noise_critic_distils_the_action_critic():
     algo = tiny_algo("dsrl", **NA, **{"critic.lr": 3e-3})
     obs = torch.randn(64, 1)

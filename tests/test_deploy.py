@@ -223,6 +223,23 @@ def test_eval_reproduces_the_runs_final_evaluation_of_each_rule(runs, capsys, mo
         final[f"{metric}/{k}"] for k in ("success_rate", "episodes", "return", "length"))
 
 
+def test_eval_q_vs_mc_reproduces_the_runs_own_final_pairs(runs, capsys, tmp_path):
+    """`ogpo eval --q-vs-mc DIR` at the run's seed and episodes writes exactly the (Q, return) pairs the run's
+    final evaluation wrote, and prints their summary; a BC checkpoint has no critic to score with."""
+    from ogpo.train.rundir import read_q_vs_mc
+
+    cfg = build_config("cpu", task="toy-pointmaze", algo="ogpo+", overrides=RUN)
+    assert main(["eval", "--checkpoint", str(runs / "ft"), "--episodes", str(cfg.train.eval_episodes),
+                 "--envs", str(cfg.train.eval_envs), "--seed", str(cfg.train.seed + 1), "--q-vs-mc", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    own, again = read_q_vs_mc(runs / "ft")[-1], read_q_vs_mc(tmp_path)
+    assert len(again) == 1 and again[0] == own and len(own["q"]) > 0
+    assert out["q_vs_mc"]["bias"] == pytest.approx(np.mean(own["q"]) - np.mean(own["mc"]), abs=1e-3)
+    assert out["q_vs_mc_file"] == str(tmp_path / "q_vs_mc" / f"{own['env_steps']}.json")
+    assert main(["eval", "--checkpoint", str(runs / "bc"), "--episodes", "2", "--q-vs-mc", str(tmp_path)]) == 2
+    assert "has no acting rule" in capsys.readouterr().err
+
+
 def test_eval_set_changes_how_a_checkpoint_acts_and_refuses_a_new_network_shape(runs, capsys):
     from ogpo.train.evaluate import load_acting_policy
 

@@ -210,7 +210,7 @@ def test_an_evaluation_episode_a_fault_ends_at_a_chunks_first_step_gives_no_q_vs
     from ogpo.config import build_config
     from ogpo.normalization import Normalizer
     from ogpo.policies import make_policy
-    from ogpo.train.evaluate import ValueProbe
+    from ogpo.train.value_probe import ValueProbe
 
     task = faulty_task()
     cfg = build_config("cpu", task="toy-pointmaze", overrides={"policy.hidden_dim": 16, "policy.num_layers": 1})

@@ -245,9 +245,23 @@ def test_bf16_hidden_layers_match_fp32_within_tolerance():
 
 
 def test_discounted_returns_to_go_closed_form():
-    from ogpo.train.evaluate import discounted_returns_to_go
+    from ogpo.train.value_probe import discounted_returns_to_go
 
     np.testing.assert_allclose(discounted_returns_to_go(np.array([-1.0, -1.0, 4.0]), 0.5), [-1 - 0.5 + 1, -1 + 2, 4])
+
+
+def test_chunk_returns_to_go_closed_form_and_the_per_step_return_for_summed_chunks():
+    from ogpo.train.value_probe import chunk_returns_to_go, discounted_returns_to_go
+
+    rewards, starts = np.array([0.0, 0.0, 1.0, 0.0, 2.0]), np.array([0, 2, 4])
+    # max: R = (0, 1, 2); G2 = 2, G1 = 1 + 0.5^2 * 2, G0 = 0 + 0.5^2 * G1
+    np.testing.assert_allclose(chunk_returns_to_go(rewards, starts, 0.5, "max"), [0.375, 1.5, 2.0])
+    rewards = np.random.default_rng(0).normal(size=23)
+    starts = np.array([0, 4, 8, 12, 16, 20])  # the last chunk cut short by the episode's end
+    np.testing.assert_allclose(chunk_returns_to_go(rewards, starts, 0.9, "sum"),
+                               discounted_returns_to_go(rewards, 0.9)[starts])
+    with pytest.raises(ValueError, match="unknown chunk reward"):
+        chunk_returns_to_go(rewards, starts, 0.9, "mean")
 
 
 def test_value_probe_pairs_each_decision_with_its_monte_carlo_return():
@@ -255,7 +269,8 @@ def test_value_probe_pairs_each_decision_with_its_monte_carlo_return():
     each with the discounted return of the steps left in its episode."""
     from ogpo.envs.registry import get_task
     from ogpo.policies import make_policy
-    from ogpo.train.evaluate import ValueProbe, evaluate
+    from ogpo.train.evaluate import evaluate
+    from ogpo.train.value_probe import ValueProbe
 
     cfg = build_config("cpu", task="toy-pointmaze", overrides={"policy.hidden_dim": 16, "policy.num_layers": 1})
     task = get_task("toy-pointmaze")

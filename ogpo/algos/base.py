@@ -15,11 +15,12 @@ from ogpo import OGPOError
 from ogpo.algos.registry import ALGORITHMS, method_spec
 from ogpo.buffers import ReplayBuffer, SequenceBatch
 from ogpo.config import RunConfig
-from ogpo.critics import CriticEnsemble, critic_loss, ema_update, pick, random_head_min, score_candidates, td_target
+from ogpo.critics import CriticEnsemble, aggregate, critic_loss, ema_update, pick, random_head_min, score_candidates, td_target
 from ogpo.encoders import augment_frames
 from ogpo.policies import GenerativePolicy
 from ogpo.policies.base import Actor, ConditionalMLP, set_hidden_precision
 from ogpo.train.timing import PhaseTimer
+from ogpo.train.value_probe import ValueProbe
 
 if TYPE_CHECKING:
     from ogpo.envs.vector import ChunkSteps
@@ -140,6 +141,10 @@ class Method(Actor, Protocol):
     def evaluation_policy(self) -> Actor:
         """What `eval/*` scores: a GCP of the method, or the method itself (as it acts)."""
 
+    def value_probe(self) -> ValueProbe | None:
+        """A fresh Q-vs-Monte-Carlo probe (`q_vs_mc/*`) of its target critic on what `evaluation_policy()` just
+        sampled; None without a Q of what it executes (DPPO's V(s))."""
+
     def pretrain_critic_update(self, demos: ReplayBuffer) -> dict[str, Tensor]:
         """One offline critic update on the demonstrations (train/critic_pretrain.py), for a method whose registry
         entry names `critic_pretrain_steps`."""
@@ -239,6 +244,16 @@ class Algorithm:
         network reproduces the evaluated policy. Methods that act and are evaluated through more than a GCP (noise
         or edit policies, DPPO) return themselves."""
         return self.policy if self.cfg.train.eval_policy == "online" else self.policy_target
+
+    def value_probe(self) -> ValueProbe | None:
+        """The target critic's aggregated Q of each sampled chunk, against the per-step discounted return, where the
+        critic scores (state, action chunk) pairs (the registry's `has_chunk_critic`)."""
+        if not method_spec(self.cfg.train.algo).has_chunk_critic(self.cfg):
+            return None
+        c = self.cfg.critic
+        return ValueProbe(lambda obs, chunks, frames=None: aggregate(self.critic_target(obs, chunks, frames),
+                                                                     c.target_aggregation),
+                          c.discount, self.cfg.train.success_bonus)
 
     def acting_modules(self) -> tuple[str, ...]:
         """The networks (names of `modules()`) that `act` (the rollout acting rule) and `evaluation_policy()` read:

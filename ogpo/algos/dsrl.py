@@ -25,10 +25,12 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from ogpo import OGPOError
 from ogpo.algos.base import check_finite
 from ogpo.algos.sac import OffPolicyBaseline, SACTrainer, TanhGaussian, ensemble_value, select_heads
 from ogpo.buffers import ReplayBuffer, SequenceBatch, with_success_bonus
-from ogpo.critics import CriticEnsemble, critic_loss
+from ogpo.critics import CriticEnsemble, aggregate, critic_loss
+from ogpo.train.value_probe import ValueProbe
 
 _CHUNK_FIELDS = ("obs", "noise", "reward", "bootstrap", "next_obs")
 
@@ -47,6 +49,7 @@ class DSRL(OffPolicyBaseline):
         self.sac = SACTrainer(self.noise_policy, d.sac_lr, d.target_entropy * dim, grad_clip=d.grad_clip)
         self.extra_modules["noise_policy"] = self.noise_policy
         self.extra_optimizers.update(self.sac.optimizers("noise_policy"))
+        self.sampled_noise = torch.zeros(0, dim, device=self.device)  # [B, D] of the last `sample`
         if self.noise_space:  # `critic` is Q_W(s, w): the noise has the chunk's size
             self.critic_grad_clip = d.grad_clip
             capacity = max(1, cfg.train.buffer_capacity // policy.horizon)
@@ -72,7 +75,8 @@ class DSRL(OffPolicyBaseline):
                frames: Tensor | None = None) -> Tensor:
         """GCP(s, w): w ~ pi_W(s) when exploring (`sde`); for `ode` (evaluation) a draw too, or with
         `dsrl.eval_noise mode` pi_W's mode s*tanh(mu)."""
-        return self.steer(obs, self._noise(obs, mode, generator))
+        self.sampled_noise = self._noise(obs, mode, generator)  # [B, D]: what the noise critic's probe scores
+        return self.steer(obs, self.sampled_noise)
 
     def _noise(self, obs: Tensor, mode: str, generator: torch.Generator | None) -> Tensor:
         deterministic = mode == "ode" and self.cfg.dsrl.eval_noise == "mode"
@@ -89,6 +93,21 @@ class DSRL(OffPolicyBaseline):
 
     def evaluation_policy(self) -> "DSRL":
         return self  # the steered GCP, as it acts
+
+    def value_probe(self) -> ValueProbe | None:
+        """Noise variant: Q_W' of the noise each evaluated chunk was denoised from, against the return in its own
+        chunk-level reward and discount (`chunk_returns_to_go`); NA: the action critic's probe."""
+        if not self.noise_space:
+            return super().value_probe()
+        c = self.cfg.critic
+
+        def q(obs: Tensor, chunks: Tensor, frames: Tensor | None = None) -> Tensor:
+            if len(self.sampled_noise) != len(obs):
+                raise OGPOError("DSRL's value probe scores the noises of its last `sample` call, of "
+                                f"{len(self.sampled_noise)} states, not {len(obs)}: call sample first")
+            return aggregate(self.critic_target(obs, self.sampled_noise), c.target_aggregation)
+
+        return ValueProbe(q, c.discount, self.cfg.train.success_bonus, chunk_reward=self.cfg.dsrl.chunk_reward)
 
     def acting_modules(self) -> tuple[str, ...]:
         return ("policy", "noise_policy")  # the frozen GCP steered by the noise policy, acting and evaluated

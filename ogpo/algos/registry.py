@@ -52,8 +52,9 @@ class MethodSpec:
     """It trains the shared Q ensemble (`Algorithm.critic`, checkpoint groups critic and critic_target). False:
     DPPO, whose critic is a V(s) of its own; its `critic` is None."""
     scores_action_chunks: Callable[[RunConfig], bool] = always
-    """Under a config, whether that Q scores (state, action chunk) pairs, as the Q-vs-Monte-Carlo diagnostic
-    (`q_vs_mc/*`) and `ogpo analyze` need (DSRL's noise variant scores (state, noise) pairs)."""
+    """Under a config, whether that Q scores (state, action chunk) pairs, as `ogpo analyze` and the default
+    Q-vs-Monte-Carlo probe (`Algorithm.value_probe`) need (DSRL's noise variant scores (state, noise) pairs and
+    builds its own probe)."""
     critic_pretrain_steps: str | None = None
     """Config key of the number of offline critic updates on the demonstrations before going online
     (train/critic_pretrain.py; calql, wsrl, qc), -1 meaning as many as the BC start took; None: no such phase."""

@@ -8,12 +8,10 @@ score (tasks that report `info["score"]`) = the mean over episodes of each episo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
-from torch import Tensor
 
 from ogpo import OGPOError
 from ogpo.algos.base import Method, make_algorithm
@@ -26,37 +24,8 @@ from ogpo.normalization import Normalizer
 from ogpo.policies import Actor, task_policy
 from ogpo.train.checkpoint import load_checkpoint, load_intact
 from ogpo.train.timing import PhaseTimer
+from ogpo.train.value_probe import ValueProbe
 from ogpo.video import VideoRequest
-
-
-def discounted_returns_to_go(rewards: np.ndarray, gamma: float) -> np.ndarray:
-    """G_t = sum_{k >= t} gamma^(k-t) r_k for one episode's rewards [T] (no bootstrap past its end)."""
-    returns = np.zeros(len(rewards) + 1)
-    for t in range(len(rewards) - 1, -1, -1):
-        returns[t] = rewards[t] + gamma * returns[t + 1]
-    return returns[:-1]
-
-
-@dataclass
-class ValueProbe:
-    """The Q-vs-Monte-Carlo diagnostic (the authors' plot_q_vs_mc): `q(obs, chunks, frames)` scores each executed
-    chunk (normalised obs [n, O], chunks [n, D], image tasks' frames or None -> [n]); after its episode ends it is paired with the discounted return
-    actually collected from that decision point on, in the training reward (success bonus included)."""
-
-    q: Callable[[Tensor, Tensor, Tensor | None], Tensor]
-    gamma: float
-    success_bonus: float = 0.0
-    pairs: list[tuple[float, float]] = field(default_factory=list)
-    """(Q, Monte-Carlo return) of every decision point of the evaluation's episodes that no simulator fault cut short."""
-
-    def summary(self) -> dict[str, float]:
-        q, mc = np.asarray(self.pairs, dtype=np.float64).reshape(-1, 2).T
-        if len(q) < 2:
-            return {}
-        corr = float(np.corrcoef(q, mc)[0, 1]) if q.std() > 0 and mc.std() > 0 else 0.0
-        return {"q_vs_mc/q_mean": float(q.mean()), "q_vs_mc/mc_mean": float(mc.mean()),
-                "q_vs_mc/bias": float((q - mc).mean()), "q_vs_mc/abs_error": float(np.abs(q - mc).mean()),
-                "q_vs_mc/corr": corr}
 
 
 @torch.no_grad()
@@ -105,8 +74,9 @@ def evaluate(task: Task, policy: Actor, normalizer: Normalizer, episodes: int, n
         for record in chunk.finished:
             env = record.env_index
             if record.fault is None:  # a fault cut the episode short: its returns are not the policy's
-                returns = discounted_returns_to_go(np.asarray(rewards[env]), probe.gamma)
-                probe.pairs += [(q, float(returns[start])) for q, start in decisions[env]]
+                values, starts = zip(*decisions[env])
+                returns = probe.returns(np.asarray(rewards[env]), np.asarray(starts))
+                probe.pairs += [(q, float(ret)) for q, ret in zip(values, returns)]
             decisions[env], rewards[env] = [], []
     envs.film_episodes = 0
     if owned:
@@ -131,13 +101,14 @@ ACTING_RULE_MODE = "sde"
 
 def evaluate_acting_rule(task: Task, algo: Method, normalizer: Normalizer, episodes: int, num_envs: int, seed: int,
                          device: torch.device | str = "cpu", envs: VecEnv | None = None,
-                         video: VideoRequest | None = None, timer: PhaseTimer | None = None) -> dict[str, float]:
+                         probe: ValueProbe | None = None, video: VideoRequest | None = None,
+                         timer: PhaseTimer | None = None) -> dict[str, float]:
     """`evaluate` of the rollout acting rule: `algo.act` as training rollouts act (OGPO: the best of
     `actor.act_best_of_n` EMA-actor SDE chunks under the target critic; QC, EXPO: their best-of-N; DSRL, DPPO:
     the method), rather than the GCP `evaluation_policy()` samples. Fine-tuning logs it as `eval_acting/*`
     (`as_acting_metrics`), `ogpo eval --mode acting` prints it; the keys returned are `evaluate`'s."""
-    return evaluate(task, algo, normalizer, episodes, num_envs, seed, ACTING_RULE_MODE, device, envs, video=video,
-                    timer=timer, phase="eval/acting")
+    return evaluate(task, algo, normalizer, episodes, num_envs, seed, ACTING_RULE_MODE, device, envs, probe, video,
+                    timer, "eval/acting")
 
 
 def as_acting_metrics(result: dict[str, float]) -> dict[str, float]:
@@ -162,8 +133,8 @@ def load_acting_policy(path, device: torch.device | str = "cpu", rule: bool = Fa
     acting = meta.get("acting_policy", "policy")
     if rule:
         if meta.get("kind") != "finetune":
-            raise OGPOError(f"{path} is a {meta.get('kind', 'BC')} checkpoint: it has no acting rule (that is a "
-                            "fine-tuning method's); evaluate its policy with --mode ode or sde")
+            raise OGPOError(f"{path} is a {meta.get('kind', 'BC')} checkpoint: it has no acting rule or critic (those "
+                            "are a fine-tuning method's); evaluate its policy with --mode ode or sde, without --q-vs-mc")
         acting = "algorithm"
     cfg = apply_overrides(RunConfig.from_dict(meta["config"]), overrides or {})
     algo = None

@@ -31,7 +31,6 @@ from ogpo.algos import critic_pretrain_steps, method_spec, pretrains_critic_offl
 from ogpo.algos.base import Method, NonFiniteLossError, load_state_groups, make_algorithm, state_groups
 from ogpo.buffers import ReplayBuffer, with_success_bonus
 from ogpo.config import RunConfig
-from ogpo.critics import aggregate
 from ogpo.data.demoset import DemoSet
 from ogpo.encoders import frames_tensor
 from ogpo.envs.registry import Task, task_from_metadata
@@ -393,7 +392,7 @@ class Trainer:
         scores action chunks) and, on its own cadence, its rollout acting rule (`eval_acting/*`); one metric row.
         The start and the final evaluation run `train.endpoint_eval_episodes` if set, and always the acting rule."""
         t, state, algo = self.t, self.state, self.algo
-        probe = self.value_probe()
+        probe = algo.value_probe()
         video = self.video_request()
         endpoint = final or state.env_steps == 0
         episodes = t.endpoint_eval_episodes if endpoint and t.endpoint_eval_episodes > 0 else t.eval_episodes
@@ -413,15 +412,6 @@ class Trainer:
             result.update(evaluation.as_acting_metrics(acting), **{"time/eval_acting_s": time.perf_counter() - tick})
         state.last_eval_steps = state.env_steps
         return self.run_dir.log("online", state.env_steps, result, time_offset=state.time_s)
-
-    def value_probe(self) -> evaluation.ValueProbe | None:
-        """The Q-vs-Monte-Carlo diagnostic of the target critic, where it scores (state, action chunk) pairs (the
-        registry entry: not DPPO, which has a V(s), nor DSRL's noise variant, whose Q is of noises)."""
-        if not self.spec.has_chunk_critic(self.cfg):
-            return None
-        critic, how = self.algo.critic_target, self.cfg.critic.target_aggregation
-        return evaluation.ValueProbe(lambda obs, chunks, frames=None: aggregate(critic(obs, chunks, frames), how),
-                                     self.cfg.critic.discount, self.t.success_bonus)
 
     def video_request(self) -> VideoRequest | None:
         """Film this evaluation's first episodes, every `train.video_every` env steps."""

@@ -296,7 +296,7 @@ def write_q_vs_mc(run_path: Path, env_steps: int, pairs: list[tuple[float, float
     """One evaluation's (Q, Monte-Carlo return) pairs as `q_vs_mc/<env_steps>.json` (rewritten if re-evaluated)."""
     q, mc = (list(column) for column in zip(*pairs)) if pairs else ([], [])
     path = Path(run_path) / "q_vs_mc" / f"{env_steps}.json"
-    path.parent.mkdir(exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path, {"env_steps": env_steps, "q": [round(v, 4) for v in q], "mc": [round(v, 4) for v in mc]})
     return path
 
