@@ -510,7 +510,8 @@ def markdown(report: dict) -> str:
             lines += versus_lines(reference, pairs)
         if entry.get("q_vs_mc_plot"):
             lines += ["Critic against Monte-Carlo returns at each run's last evaluation (target critic's Q of the "
-                      "executed chunk vs the discounted return collected from that decision point on):", "",
+                      "executed chunk vs the discounted return collected from that decision point on; DSRL's noise "
+                      "critic: its Q of the noise the chunk came from, vs the return in its chunk-level reward):", "",
                       f"![{task} Q vs MC]({entry['q_vs_mc_plot']})", "", "| label | mean Q − return | corr(Q, return) |",
                       "|---|---|---|"]
             for label, s in entry["labels"].items():
