@@ -26,7 +26,7 @@ demo: install
 	$(BIN)/ogpo demo
 
 test: install
-	$(BIN)/python -m pytest -q -x --durations=15 tests
+	$(BIN)/python -m pytest -q -x -n auto --dist loadfile --durations=15 tests
 
 bench: install
 	$(BIN)/python benchmarks/update_throughput.py
