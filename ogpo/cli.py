@@ -211,6 +211,10 @@ def cmd_eval(args) -> dict:
             raise OGPOError(f"{meta['config']['train']['algo']} has no Q critic of what it executes (DPPO learns a "
                             "V(s)): there is no Q-vs-Monte-Carlo diagnostic; drop --q-vs-mc")
         policy = policy if rule else policy.evaluation_policy()
+        existing = Path(args.q_vs_mc) / "q_vs_mc" / f"{meta['loop']['env_steps']}.json"
+        if existing.exists():  # a run's own evaluation, or an earlier --q-vs-mc: never overwritten
+            raise OGPOError(f"{existing} already holds Q-vs-Monte-Carlo pairs of this checkpoint's env step; pass "
+                            "--q-vs-mc another directory (or delete that file to replace it)")
     task = task_from_metadata(meta["task"])
     video = None
     if args.video:
@@ -260,7 +264,8 @@ def add_eval(sub, argv: list[str]) -> None:
     p.add_argument("--q-vs-mc", metavar="DIR",
                    help="also score every executed decision with the run's target critic and pair it with its "
                         "Monte-Carlo return, as a run's own evaluations do (q_vs_mc/*); writes the pairs to "
-                        "DIR/q_vs_mc/<env steps>.json (a run directory: where `ogpo report` reads them) and prints "
+                        "DIR/q_vs_mc/<env steps>.json (a run directory: where `ogpo report` reads them; an existing file is "
+                        "never overwritten) and prints "
                         "their bias and correlation (fine-tuning checkpoints of methods with a Q critic)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="change how the checkpoint acts, not its networks (repeatable), e.g. qc.best_of_n=1 for QC's "

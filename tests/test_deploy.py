@@ -236,6 +236,9 @@ def test_eval_q_vs_mc_reproduces_the_runs_own_final_pairs(runs, capsys, tmp_path
     assert len(again) == 1 and again[0] == own and len(own["q"]) > 0
     assert out["q_vs_mc"]["bias"] == pytest.approx(np.mean(own["q"]) - np.mean(own["mc"]), abs=1e-3)
     assert out["q_vs_mc_file"] == str(tmp_path / "q_vs_mc" / f"{own['env_steps']}.json")
+    assert main(["eval", "--checkpoint", str(runs / "ft"), "--episodes", "2", "--q-vs-mc", str(runs / "ft")]) == 2
+    assert "already holds Q-vs-Monte-Carlo pairs" in capsys.readouterr().err  # the run's own file is kept
+    assert read_q_vs_mc(runs / "ft")[-1] == own
     assert main(["eval", "--checkpoint", str(runs / "bc"), "--episodes", "2", "--q-vs-mc", str(tmp_path)]) == 2
     assert "has no acting rule" in capsys.readouterr().err
 
