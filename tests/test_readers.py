@@ -154,6 +154,34 @@ def test_robomimic_round_trip(tmp_path: Path) -> None:
         write_robomimic_hdf5(tmp_path / "bad.hdf5", unmarked, ENV_ARGS, keys)
 
 
+@pytest.mark.parametrize("fmt", ["robomimic", "ogbench"])
+def test_a_failed_write_keeps_the_file_already_there_and_leaves_no_temp_file(fmt, tmp_path: Path, monkeypatch) -> None:
+    """Both demo writers write through `ogpo.data.replacing`: an error mid-write (here while the archive or a
+    dataset is written) keeps the earlier file byte for byte and deletes the partial one."""
+    import ogpo.data.ogbench_npz as ogbench_npz
+    import ogpo.data.robomimic_hdf5 as robomimic_hdf5
+
+    demos = DemoSet(np.zeros((4, 3)), np.zeros((4, 1)), [-1.0, 0.0, -1.0, 0.0], [2, 4], [True, True])
+    path = tmp_path / ("demos.hdf5" if fmt == "robomimic" else "demos.npz")
+    write = {"robomimic": lambda: robomimic_hdf5.write_robomimic_hdf5(path, demos, ENV_ARGS, [("object", 3)]),
+             "ogbench": lambda: ogbench_npz.write_ogbench_npz(path, demos)}[fmt]
+    write()
+    before = path.read_bytes()
+
+    def fail(*args, **kwargs):
+        raise OSError("disk full")
+
+    if fmt == "robomimic":
+        monkeypatch.setattr(robomimic_hdf5, "_write_camera_frames", fail)
+        demos = DemoSet(demos.observations, demos.actions, demos.rewards, demos.episode_ends, demos.success,
+                        images={"agentview": np.zeros((4, 8, 8, 3), np.uint8)})
+    else:
+        monkeypatch.setattr(ogbench_npz.np, "savez_compressed", fail)
+    with pytest.raises(OSError, match="disk full"):
+        write()
+    assert path.read_bytes() == before and [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
 def test_robomimic_writer_refuses_rewards_it_cannot_store(tmp_path: Path) -> None:
     demos = DemoSet(np.zeros((2, 3)), np.zeros((2, 1)), [0.5, -1.0], [2], [True])
     with pytest.raises(OGPOError, match="not all -1 or 0"):

@@ -7,16 +7,39 @@ a data-set root under which a task's public data sets (`Task.datasets`) are look
 from __future__ import annotations
 
 import importlib
+import os
+import uuid
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING, Iterator
 
 import numpy as np
-from typing import TYPE_CHECKING
 
 from ogpo import OGPOError
 from ogpo.data.demoset import DemoSet
 
 if TYPE_CHECKING:
     from ogpo.envs.registry import Task
+
+@contextmanager
+def replacing(path: str | os.PathLike) -> Iterator[str]:
+    """A temporary path beside `path` for a writer to write the whole file to; once written it is fsynced and
+    renamed over `path`, and if writing fails it is deleted: a reader never sees half a file, and a file already
+    at `path` survives a failed write."""
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    # The same directory, so os.replace is a rename on one file system; a unique name, so writers don't clash.
+    tmp_path = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.tmp")
+    try:
+        yield tmp_path
+        with open(tmp_path, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp_path, path)
+    except BaseException:
+        if os.path.exists(tmp_path):
+            os.unlink(tmp_path)
+        raise
+
 
 READERS = {
     # format: (module under ogpo.data, reader function, description for messages)

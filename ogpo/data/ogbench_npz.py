@@ -15,13 +15,13 @@ trajectory's last row when building transitions, since that row's next observati
 from __future__ import annotations
 
 import os
-import uuid
 import zipfile
 import zlib
 
 import numpy as np
 
 from ogpo import OGPOError
+from ogpo.data import replacing
 from ogpo.data.demoset import DemoSet
 
 REQUIRED_KEYS = ("observations", "actions", "terminals")
@@ -155,18 +155,5 @@ def write_ogbench_npz(
     if qvel is not None:
         arrays["qvel"] = np.asarray(qvel, dtype=np.float32)
 
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    # Same directory so os.replace is a rename on one file system; a unique name so concurrent writers don't
-    # clash. Saving through a file object keeps np.savez from appending ".npz" to the name.
-    tmp_path = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.tmp")
-    try:
-        with open(tmp_path, "xb") as f:
-            np.savez_compressed(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        if os.path.exists(tmp_path):
-            os.unlink(tmp_path)
-        raise
+    with replacing(path) as tmp_path, open(tmp_path, "xb") as f:
+        np.savez_compressed(f, **arrays)  # through a file object: np.savez would append ".npz" to a name

@@ -21,12 +21,12 @@ from __future__ import annotations
 import json
 import os
 import re
-import uuid
 
 import h5py
 import numpy as np
 
 from ogpo import OGPOError
+from ogpo.data import replacing
 from ogpo.data.demoset import DemoSet
 
 SINGLE_ARM_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
@@ -270,40 +270,29 @@ def write_robomimic_hdf5(
     if demos.images:
         env_args = camera_env_args(env_args, demos.images)
 
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    tmp_path = os.path.join(directory, f".{os.path.basename(path)}.{uuid.uuid4().hex}.tmp")
-    try:
-        with h5py.File(tmp_path, "x") as file:
-            data = file.create_group("data")
-            data.attrs["total"] = len(demos.observations)
-            data.attrs["env_args"] = json.dumps(env_args)
-            columns = np.cumsum([0, *widths])
-            for e, (start, end) in enumerate(zip(starts, ends)):
-                demo = data.create_group(f"demo_{e}")
-                demo.attrs["num_samples"] = end - start
-                obs = demos.observations[start:end]  # [T, O]
-                next_obs = np.concatenate([obs[1:], obs[-1:]])
-                for (key, _), lo, hi in zip(obs_keys, columns[:-1], columns[1:]):
-                    demo.create_dataset(f"obs/{key}", data=obs[:, lo:hi])
-                    demo.create_dataset(f"next_obs/{key}", data=next_obs[:, lo:hi])
-                for camera, frames in (demos.images or {}).items():
-                    _write_camera_frames(demo, camera, frames[start:end])
-                demo.create_dataset("actions", data=demos.actions[start:end])
-                demo.create_dataset("rewards", data=(demos.rewards[start:end] == 0.0).astype(np.float64))
-                dones = (demos.rewards[start:end] == 0.0).astype(np.int64)
-                dones[-1] = 1
-                demo.create_dataset("dones", data=dones)
-                if states is not None:
-                    demo.create_dataset("states", data=np.asarray(states[e]))
-                if demos.model_xml is not None:
-                    demo.attrs["model_file"] = demos.model_xml
-            for name, episodes in (masks or {}).items():
-                file.create_dataset(f"mask/{name}", data=np.array([f"demo_{e}" for e in episodes], dtype="S"))
-        with open(tmp_path, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp_path, path)
-    except BaseException:
-        if os.path.exists(tmp_path):
-            os.unlink(tmp_path)
-        raise
+    with replacing(path) as tmp_path, h5py.File(tmp_path, "x") as file:
+        data = file.create_group("data")
+        data.attrs["total"] = len(demos.observations)
+        data.attrs["env_args"] = json.dumps(env_args)
+        columns = np.cumsum([0, *widths])
+        for e, (start, end) in enumerate(zip(starts, ends)):
+            demo = data.create_group(f"demo_{e}")
+            demo.attrs["num_samples"] = end - start
+            obs = demos.observations[start:end]  # [T, O]
+            next_obs = np.concatenate([obs[1:], obs[-1:]])
+            for (key, _), lo, hi in zip(obs_keys, columns[:-1], columns[1:]):
+                demo.create_dataset(f"obs/{key}", data=obs[:, lo:hi])
+                demo.create_dataset(f"next_obs/{key}", data=next_obs[:, lo:hi])
+            for camera, frames in (demos.images or {}).items():
+                _write_camera_frames(demo, camera, frames[start:end])
+            demo.create_dataset("actions", data=demos.actions[start:end])
+            demo.create_dataset("rewards", data=(demos.rewards[start:end] == 0.0).astype(np.float64))
+            dones = (demos.rewards[start:end] == 0.0).astype(np.int64)
+            dones[-1] = 1
+            demo.create_dataset("dones", data=dones)
+            if states is not None:
+                demo.create_dataset("states", data=np.asarray(states[e]))
+            if demos.model_xml is not None:
+                demo.attrs["model_file"] = demos.model_xml
+        for name, episodes in (masks or {}).items():
+            file.create_dataset(f"mask/{name}", data=np.array([f"demo_{e}" for e in episodes], dtype="S"))
