@@ -358,36 +358,6 @@ def test_bc_loss_with_exact_epsilon_equals_irreducible_value():
     assert policy.bc_loss(torch.zeros(n, 1), actions).item() > 1.5 * expected
 
 
-def test_bc_training_moves_ode_samples_to_modes():
-    """A tiny policy cloned on a 1-D bimodal target (+-0.5, std 0.05) puts its DDIM samples on the two modes."""
-    torch.manual_seed(0)
-    cfg = PolicyConfig(kind="diffusion", horizon=1, denoising_steps=10, hidden_dim=64, num_layers=2, time_embed_dim=16)
-    policy = DiffusionPolicy(obs_dim=1, act_dim=1, cfg=cfg)
-
-    def near_modes(x):
-        return ((x.abs() - 0.5).abs() < 0.15).float().mean().item()
-
-    gen = torch.Generator().manual_seed(1)
-    before = policy.sample_chain(torch.zeros(1, 1), 2000, "ode", generator=gen).latents[0, :, -1, 0]
-    steps, batch = 1000, 256
-    opt = torch.optim.Adam(policy.parameters(), lr=5e-3)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    obs = torch.zeros(batch, 1)
-    for _ in range(steps):
-        a = torch.where(torch.rand(batch, 1) < 0.5, -0.5, 0.5) + 0.05 * torch.randn(batch, 1)
-        loss = policy.bc_loss(obs, a)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        sched.step()
-    gen = torch.Generator().manual_seed(1)
-    after = policy.sample_chain(torch.zeros(1, 1), 2000, "ode", generator=gen).latents[0, :, -1, 0]
-    assert near_modes(before) < 0.4
-    assert near_modes(after) > 0.75, near_modes(after)
-    assert 0.35 < (after > 0).float().mean().item() < 0.65  # both modes kept
-    assert (after.abs() < 0.25).float().mean().item() < 0.15  # little mass between the modes
-
-
 # --------------------------------------------------------------------------------------------------------------
 # OGPO on a diffusion policy
 

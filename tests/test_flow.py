@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from ogpo.config import PolicyConfig
+from ogpo.policies import make_policy
 from ogpo.policies.flow import FlowPolicy
 
 
@@ -303,11 +304,13 @@ def test_bc_loss_with_exact_velocity_equals_irreducible_value():
     assert policy.bc_loss(torch.zeros(n, 1), actions).item() > 1.5 * expected
 
 
-def test_bc_training_moves_ode_samples_to_modes():
-    """A tiny policy cloned on a 1-D bimodal target (+-0.5, std 0.05) puts its ODE samples on the two modes."""
+@pytest.mark.parametrize("kind", ["flow", "diffusion"])
+def test_bc_training_moves_ode_samples_to_modes(kind):
+    """A tiny policy of either kind cloned on a 1-D bimodal target (+-0.5, std 0.05) puts its ODE (DDIM) samples
+    on the two modes."""
     torch.manual_seed(0)
-    cfg = PolicyConfig(horizon=1, denoising_steps=10, hidden_dim=64, num_layers=2, time_embed_dim=16)
-    policy = FlowPolicy(obs_dim=1, act_dim=1, cfg=cfg)
+    cfg = PolicyConfig(kind=kind, horizon=1, denoising_steps=10, hidden_dim=64, num_layers=2, time_embed_dim=16)
+    policy = make_policy(1, 1, cfg)
 
     def near_modes(x):
         return ((x.abs() - 0.5).abs() < 0.15).float().mean().item()
