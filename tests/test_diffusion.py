@@ -325,19 +325,6 @@ def test_chain_log_prob_is_one_batched_network_call_and_differentiable():
         small_policy(min_std=0.0).chain_log_prob(obs, chain.latents)
 
 
-@pytest.mark.parametrize("mode", ["ode", "sde"])
-def test_denoise_reproduces_sample_chain_from_the_same_noise_and_is_differentiable(mode):
-    policy = small_policy(clip=True)
-    obs = torch.randn(3, 4)
-    chain = policy.sample_chain(obs, 1, mode, generator=torch.Generator().manual_seed(0), with_log_prob=False)
-    gen = torch.Generator().manual_seed(0)
-    noise = torch.randn(3, 1, policy.chunk_dim, generator=gen)[:, 0]  # the chain's first draw
-    actions = policy.denoise(obs, noise, mode, generator=gen)
-    torch.testing.assert_close(actions, chain.actions[:, 0], atol=1e-6, rtol=0)
-    actions.sum().backward()
-    assert all(p.grad is not None for p in policy.epsilon.parameters())
-
-
 # --------------------------------------------------------------------------------------------------------------
 # Denoising (BC) loss and training
 

@@ -336,9 +336,15 @@ def test_bc_training_moves_ode_samples_to_modes(kind):
     assert (after.abs() < 0.25).float().mean().item() < 0.15  # little mass between the modes
 
 
+@pytest.mark.parametrize("kind", ["flow", "diffusion"])
 @pytest.mark.parametrize("mode", ["ode", "sde"])
-def test_denoise_reproduces_sample_chain_from_the_same_noise_and_is_differentiable(mode):
-    policy = small_policy(clip=True)
+def test_denoise_reproduces_sample_chain_from_the_same_noise_and_is_differentiable(kind, mode):
+    """Either policy kind's single-chain `denoise` (BPTT's and DSRL's path) equals `sample_chain` fed the
+    same first draw and generator, and passes gradients to every network weight."""
+    torch.manual_seed(0)
+    cfg = PolicyConfig(kind=kind, horizon=2, denoising_steps=5, hidden_dim=32, num_layers=2, time_embed_dim=8,
+                       clip_intermediate=True, noise_clip=3.0)
+    policy = make_policy(4, 3, cfg)
     obs = torch.randn(3, 4)
     chain = policy.sample_chain(obs, 1, mode, generator=torch.Generator().manual_seed(0), with_log_prob=False)
     gen = torch.Generator().manual_seed(0)
@@ -346,4 +352,4 @@ def test_denoise_reproduces_sample_chain_from_the_same_noise_and_is_differentiab
     actions = policy.denoise(obs, noise, mode, generator=gen)
     torch.testing.assert_close(actions, chain.actions[:, 0], atol=1e-6, rtol=0)
     actions.sum().backward()
-    assert all(p.grad is not None for p in policy.velocity.parameters())
+    assert all(p.grad is not None for p in policy.parameters())
